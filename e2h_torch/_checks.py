@@ -1,0 +1,128 @@
+"""Input validation shared by every public op.
+
+Each helper raises ``TypeError`` (wrong Python / tensor type or dtype) or
+``ValueError`` (wrong rank, size, value) with a message that names the
+argument, so that users never see a deep stack trace from inside an op.
+"""
+from __future__ import annotations
+
+import math
+from typing import Iterable, Optional, Sequence, Tuple
+
+import torch
+
+FLOAT_DTYPES: Tuple[torch.dtype, ...] = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+IMAGE_DTYPES: Tuple[torch.dtype, ...] = (torch.uint8,) + FLOAT_DTYPES
+
+
+def _dtype_names(dtypes: Iterable[torch.dtype]) -> str:
+    return ", ".join(str(d).replace("torch.", "") for d in dtypes)
+
+
+def check_tensor(x: object, name: str) -> torch.Tensor:
+    """Raise ``TypeError`` unless ``x`` is a ``torch.Tensor``."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    return x
+
+
+def check_image(
+    x: object,
+    name: str = "input",
+    *,
+    dtypes: Sequence[torch.dtype] = IMAGE_DTYPES,
+    channels: Optional[Sequence[int]] = None,
+    allow_empty_batch: bool = True,
+) -> torch.Tensor:
+    """Validate a batch of images of shape (B, C, H, W).
+
+    Args:
+        x: the object to check.
+        name: argument name used in error messages.
+        dtypes: accepted dtypes.
+        channels: accepted channel counts (``None``: any C >= 1).
+        allow_empty_batch: whether B = 0 is accepted (the op then returns an
+            empty result of the right shape).
+
+    Returns:
+        ``x`` unchanged.
+    """
+    x = check_tensor(x, name)
+    if x.dim() != 4:
+        raise ValueError(f"{name} must have shape (B, C, H, W), got {x.dim()} dimensions {tuple(x.shape)}")
+    if x.dtype not in dtypes:
+        raise TypeError(f"{name} must have dtype in ({_dtype_names(dtypes)}), got {str(x.dtype).replace('torch.', '')}")
+    b, c, h, w = x.shape
+    if channels is not None and c not in channels:
+        allowed = " or ".join(str(v) for v in channels)
+        raise ValueError(f"{name} must have {allowed} channel(s), got shape {tuple(x.shape)}")
+    if c == 0 or h == 0 or w == 0:
+        raise ValueError(f"{name} must have non-zero C, H and W, got shape {tuple(x.shape)}")
+    if b == 0 and not allow_empty_batch:
+        raise ValueError(f"{name} must have a non-empty batch, got shape {tuple(x.shape)}")
+    return x
+
+
+def check_finite(x: torch.Tensor, name: str) -> None:
+    """Raise ``ValueError`` if a float tensor holds NaN or infinity.
+
+    This costs one host-device synchronisation on accelerators.
+    """
+    if x.is_floating_point() and x.numel() > 0 and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} must be finite; it contains NaN or infinity")
+
+
+def check_same_device(**tensors: Optional[torch.Tensor]) -> None:
+    """Raise ``ValueError`` if the given tensors are not all on one device."""
+    items = [(k, v) for k, v in tensors.items() if v is not None]
+    if not items:
+        return
+    first_name, first = items[0]
+    for other_name, other in items[1:]:
+        if other.device != first.device:
+            raise ValueError(
+                f"{other_name} is on {other.device} but {first_name} is on {first.device}; "
+                "move them to one device"
+            )
+
+
+def check_odd_kernel_size(kernel_size: object, name: str = "kernel_size", minimum: int = 3) -> int:
+    """Validate an odd integer kernel size >= ``minimum`` and return it."""
+    if isinstance(kernel_size, bool) or not isinstance(kernel_size, int):
+        raise TypeError(f"{name} must be an int, got {type(kernel_size).__name__}")
+    if kernel_size < minimum or kernel_size % 2 == 0:
+        raise ValueError(f"{name} must be an odd integer >= {minimum}, got {kernel_size}")
+    return kernel_size
+
+
+def check_number(
+    value: object,
+    name: str,
+    *,
+    minimum: Optional[float] = None,
+    strict: bool = False,
+    integer: bool = False,
+) -> float:
+    """Validate a finite real number (optionally an int, optionally bounded below)."""
+    if isinstance(value, bool):
+        raise TypeError(f"{name} must be a number, got bool")
+    if integer:
+        if not isinstance(value, int):
+            raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    elif not isinstance(value, (int, float)):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
+    if not math.isfinite(float(value)):
+        raise ValueError(f"{name} must be finite, got {value}")
+    if minimum is not None:
+        if strict and not value > minimum:
+            raise ValueError(f"{name} must be > {minimum}, got {value}")
+        if not strict and not value >= minimum:
+            raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return value
+
+
+def check_choice(value: object, name: str, choices: Sequence[str]) -> str:
+    """Validate that ``value`` is one of the string ``choices``."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(repr(c) for c in choices)}, got {value!r}")
+    return value  # type: ignore[return-value]
