@@ -1,0 +1,107 @@
+"""Synthetic images with known sub-pixel geometry (the project's ground truth).
+
+Disks and rings are anti-aliased by supersampling: each pixel's value is the
+fraction of its ``s x s`` sub-samples that fall inside the shape (an area
+average). Pixel centres are at integer coordinates, x = column, y = row.
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence
+
+import torch
+import torch.nn.functional as F
+
+
+def disk_coverage(
+    height: int,
+    width: int,
+    cx: float,
+    cy: float,
+    radius: float,
+    *,
+    inner_radius: float = 0.0,
+    supersample: int = 8,
+    dtype: torch.dtype = torch.float64,
+) -> torch.Tensor:
+    """Fraction of each pixel covered by a disk (or a ring if ``inner_radius > 0``).
+
+    Args:
+        height, width: image size in pixels.
+        cx, cy: centre in pixels (x = column, y = row); may be outside the image.
+        radius: outer radius in pixels (> 0).
+        inner_radius: inner radius of a ring, 0 for a full disk.
+        supersample: sub-samples per pixel along each axis.
+
+    Returns:
+        (H, W) tensor of coverage in [0, 1].
+    """
+    if radius <= 0 or not (0 <= inner_radius < radius):
+        raise ValueError(f"need radius > inner_radius >= 0, got radius={radius}, inner_radius={inner_radius}")
+    if supersample < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample}")
+    out = torch.zeros(height, width, dtype=torch.float64)
+    x0 = max(0, int(math.floor(cx - radius - 1)))
+    x1 = min(width, int(math.ceil(cx + radius + 2)))
+    y0 = max(0, int(math.floor(cy - radius - 1)))
+    y1 = min(height, int(math.ceil(cy + radius + 2)))
+    if x0 >= x1 or y0 >= y1:
+        return out.to(dtype)
+    s = supersample
+    sub = (torch.arange(s, dtype=torch.float64) + 0.5) / s - 0.5
+    xs = (torch.arange(x0, x1, dtype=torch.float64)[:, None] + sub[None, :]).reshape(-1) - cx
+    ys = (torch.arange(y0, y1, dtype=torch.float64)[:, None] + sub[None, :]).reshape(-1) - cy
+    d2 = ys[:, None] ** 2 + xs[None, :] ** 2
+    inside = (d2 <= radius * radius).to(torch.float64)
+    if inner_radius > 0:
+        inside = inside * (d2 > inner_radius * inner_radius).to(torch.float64)
+    cov = inside.view(y1 - y0, s, x1 - x0, s).mean(dim=(1, 3))
+    out[y0:y1, x0:x1] = cov
+    return out.to(dtype)
+
+
+def smooth_texture(
+    height: int,
+    width: int,
+    *,
+    scale: float = 8.0,
+    channels: int = 1,
+    generator: Optional[torch.Generator] = None,
+    dtype: torch.dtype = torch.float64,
+) -> torch.Tensor:
+    """Band-limited random texture with zero mean and unit standard deviation.
+
+    White noise blurred by a Gaussian of ``scale`` pixels, then standardised.
+
+    Returns:
+        (channels, H, W) tensor.
+    """
+    noise = torch.randn(channels, 1, height, width, generator=generator, dtype=torch.float64)
+    r = max(1, int(math.ceil(3 * scale)))
+    t = torch.arange(-r, r + 1, dtype=torch.float64)
+    k = torch.exp(-0.5 * (t / scale) ** 2)
+    k = k / k.sum()
+    x = F.pad(noise, (r, r, r, r), mode="reflect" if min(height, width) > r else "replicate")
+    x = F.conv2d(x, k.view(1, 1, 1, -1))
+    x = F.conv2d(x, k.view(1, 1, -1, 1))
+    x = x[:, 0]
+    x = (x - x.mean()) / x.std().clamp_min(1e-12)
+    return x.to(dtype)
+
+
+def composite(background: torch.Tensor, coverage: torch.Tensor, colour: Sequence[float]) -> torch.Tensor:
+    """Paint ``colour`` over ``background`` with alpha ``coverage``.
+
+    Args:
+        background: (C, H, W) tensor.
+        coverage: (H, W) alpha in [0, 1].
+        colour: C values.
+
+    Returns:
+        New (C, H, W) tensor ``background * (1 - a) + colour * a``.
+    """
+    c = torch.as_tensor(list(colour), dtype=background.dtype).view(-1, 1, 1)
+    if c.shape[0] != background.shape[0]:
+        raise ValueError(f"colour has {c.shape[0]} values but background has {background.shape[0]} channels")
+    a = coverage.to(background.dtype)[None]
+    return background * (1 - a) + c * a
