@@ -11,11 +11,11 @@ runs on any torch device.
 from __future__ import annotations
 
 from .colour import rgb_to_grey
-# from .filters import HybridMedianBlur, hybrid_median_blur
+from .filters import HybridMedianBlur, hybrid_median_blur
 
 __all__ = [
-
-
+    "HybridMedianBlur",
+    "hybrid_median_blur",
     "rgb_to_grey",
 ]
 

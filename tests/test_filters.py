@@ -1,0 +1,204 @@
+"""Tests of the hybrid median filter against an explicit loop reference."""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from e2h_torch import HybridMedianBlur, hybrid_median_blur
+from e2h_torch._selection import median_program, program_slots, run_program
+
+
+def reference_hybrid_median(img: np.ndarray, k: int) -> np.ndarray:
+    """Slow, obvious definition: loops over pixels, replicate border, np.median."""
+    b, c, h, w = img.shape
+    r = k // 2
+    out = np.empty_like(img)
+
+    def at(plane, y, x):
+        return plane[min(max(y, 0), h - 1), min(max(x, 0), w - 1)]
+
+    for bi in range(b):
+        for ci in range(c):
+            plane = img[bi, ci].astype(np.float64)
+            for y in range(h):
+                for x in range(w):
+                    plus = [at(plane, y, x + d) for d in range(-r, r + 1)] + [
+                        at(plane, y + d, x) for d in range(-r, r + 1) if d != 0
+                    ]
+                    cross = [at(plane, y + d, x + d) for d in range(-r, r + 1)] + [
+                        at(plane, y + d, x - d) for d in range(-r, r + 1) if d != 0
+                    ]
+                    assert len(plus) == len(cross) == 4 * r + 1
+                    out[bi, ci, y, x] = np.median([plane[y, x], np.median(plus), np.median(cross)])
+    return out
+
+
+def random_images(shape, dtype, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    if dtype == torch.uint8:
+        return torch.randint(0, 256, shape, generator=g, dtype=torch.uint8)
+    return torch.rand(shape, generator=g, dtype=torch.float64).to(dtype)
+
+
+@pytest.mark.parametrize("n", [1, 3, 5, 7, 9, 11, 13, 15, 17])
+def test_median_program_is_exact_by_zero_one_principle(n):
+    # A comparator network selects the median of all inputs iff it does so for
+    # every 0/1 input (the 0-1 principle), so this check is exhaustive.
+    program, output = median_program(n)
+    bits = torch.tensor(list(itertools.product([0, 1], repeat=n)), dtype=torch.uint8).T.contiguous()
+    expected = (bits.sum(0) > n // 2).to(torch.uint8)
+    assert torch.equal(run_program(program, output, list(bits)), expected)
+    buffers = [torch.empty_like(bits[0]) for _ in range(program_slots(program, output, n))]
+    assert torch.equal(run_program(program, output, list(bits), buffers), expected)
+
+
+def test_median_program_sizes_are_small():
+    # The dedicated networks must be used: 10 ops for 5 values, 30 for 9.
+    assert len(median_program(5)[0]) == 10
+    assert len(median_program(9)[0]) == 30
+
+
+@pytest.mark.parametrize("kernel_size", [3, 5, 7, 9])
+@pytest.mark.parametrize("dtype", [torch.uint8, torch.float16, torch.bfloat16, torch.float32, torch.float64])
+@pytest.mark.parametrize("shape", [(1, 1, 7, 11), (3, 2, 13, 9)])
+def test_matches_reference(kernel_size, dtype, shape):
+    x = random_images(shape, dtype, seed=kernel_size)
+    expected = reference_hybrid_median(x.to(torch.float64).numpy(), kernel_size)
+    got = hybrid_median_blur(x, kernel_size)
+    assert got.shape == x.shape and got.dtype == dtype
+    # The median selects one of the input values, so equality is exact in every dtype.
+    np.testing.assert_array_equal(got.to(torch.float64).numpy(), expected)
+
+
+@pytest.mark.parametrize("kernel_size", [3, 5, 7])
+def test_image_smaller_than_kernel(kernel_size):
+    x = random_images((2, 3, 2, 3), torch.float32, seed=1)
+    expected = reference_hybrid_median(x.double().numpy(), kernel_size)
+    np.testing.assert_array_equal(hybrid_median_blur(x, kernel_size).double().numpy(), expected)
+
+
+@pytest.mark.parametrize("tile_elements", [1, 50, 700, 1 << 30])
+def test_tiling_does_not_change_result(tile_elements):
+    x = random_images((3, 3, 37, 41), torch.uint8, seed=2)
+    expected = hybrid_median_blur(x, 5, tile_elements=1 << 30)
+    assert torch.equal(hybrid_median_blur(x, 5, tile_elements=tile_elements), expected)
+    xg = x.double().requires_grad_()
+    assert torch.equal(hybrid_median_blur(xg, 5, tile_elements=tile_elements).detach(), expected.double())
+
+
+@pytest.mark.parametrize("dtype", [torch.uint8, torch.float32])
+def test_empty_batch(dtype):
+    x = torch.zeros(0, 3, 9, 8, dtype=dtype)
+    out = hybrid_median_blur(x)
+    assert out.shape == (0, 3, 9, 8) and out.dtype == dtype
+
+
+@pytest.mark.parametrize("kernel_size", [3, 5, 7, 9])
+@pytest.mark.parametrize("dtype", [torch.uint8, torch.float32])
+def test_constant_image_stays_constant_including_borders(kernel_size, dtype):
+    x = torch.full((2, 3, 10, 12), 200, dtype=dtype)
+    out = hybrid_median_blur(x, kernel_size)
+    assert torch.equal(out, x), "borders must not darken (zero padding would)"
+
+
+def test_edges_and_corners_are_preserved():
+    # A step edge and a bright square corner survive; an isolated spike does not.
+    x = torch.zeros(1, 1, 20, 20)
+    x[..., 5:15, 5:15] = 1.0
+    x[..., 2, 17] = 1.0
+    out = hybrid_median_blur(x, 5)
+    assert out[0, 0, 2, 17] == 0.0
+    assert torch.equal(out[..., 5:15, 5:15], x[..., 5:15, 5:15])
+    assert out.sum() == x[..., 5:15, 5:15].sum()
+
+
+def test_batch_and_channels_are_independent():
+    x = random_images((3, 2, 15, 16), torch.float32, seed=3)
+    full = hybrid_median_blur(x, 5)
+    for b in range(3):
+        for c in range(2):
+            assert torch.equal(full[b : b + 1, c : c + 1], hybrid_median_blur(x[b : b + 1, c : c + 1], 5))
+
+
+def test_nan_policy_propagates_within_arms_only():
+    x = random_images((1, 1, 15, 15), torch.float32, seed=4)
+    x[0, 0, 7, 7] = float("nan")
+    out = hybrid_median_blur(x, 5)
+    nan = torch.isnan(out[0, 0])
+    expected = torch.zeros(15, 15, dtype=torch.bool)
+    for d in range(-2, 3):
+        expected[7, 7 + d] = expected[7 + d, 7] = True
+        expected[7 + d, 7 + d] = expected[7 + d, 7 - d] = True
+    assert torch.equal(nan, expected)
+
+
+def test_infinities_are_ordinary_values():
+    x = torch.zeros(1, 1, 9, 9)
+    x[..., 4, 4] = float("inf")
+    out = hybrid_median_blur(x, 3)
+    assert torch.isfinite(out).all() and out.max() == 0
+
+
+def test_input_not_modified():
+    x = random_images((2, 3, 11, 13), torch.uint8, seed=5)
+    before = x.clone()
+    hybrid_median_blur(x, 5)
+    assert torch.equal(x, before)
+
+
+def test_non_contiguous_input():
+    x = random_images((2, 13, 11, 3), torch.float32, seed=6).permute(0, 3, 1, 2)
+    assert not x.is_contiguous()
+    assert torch.equal(hybrid_median_blur(x, 5), hybrid_median_blur(x.contiguous(), 5))
+
+
+def test_gradcheck_float64():
+    x = random_images((1, 2, 7, 8), torch.float64, seed=7).requires_grad_()
+    assert torch.autograd.gradcheck(lambda t: hybrid_median_blur(t, 3), (x,), eps=1e-6, atol=1e-5)
+    assert torch.autograd.gradcheck(lambda t: hybrid_median_blur(t, 5), (x,), eps=1e-6, atol=1e-5)
+
+
+def test_gradient_routes_to_selected_pixel():
+    x = random_images((1, 1, 9, 9), torch.float64, seed=8).requires_grad_()
+    out = hybrid_median_blur(x, 5)
+    out[0, 0, 4, 4].backward()
+    g = x.grad[0, 0]
+    assert g.sum().item() == pytest.approx(1.0)
+    (iy, ix) = divmod(int(g.argmax()), 9)
+    assert x[0, 0, iy, ix].item() == out[0, 0, 4, 4].item()
+
+
+def test_module_matches_functional():
+    x = random_images((2, 3, 12, 10), torch.float32, seed=9)
+    m = HybridMedianBlur(7)
+    assert "kernel_size=7" in repr(m)
+    assert torch.equal(m(x), hybrid_median_blur(x, 7))
+    assert list(m.parameters()) == []
+
+
+@pytest.mark.parametrize(
+    "bad, exc, match",
+    [
+        (torch.zeros(3, 8, 8), ValueError, "input"),
+        (torch.zeros(1, 1, 1, 8, 8), ValueError, "input"),
+        (torch.zeros(1, 1, 8, 8, dtype=torch.int32), TypeError, "input"),
+        (torch.zeros(1, 1, 8, 8, dtype=torch.bool), TypeError, "input"),
+        (torch.zeros(1, 0, 8, 8), ValueError, "input"),
+        (torch.zeros(1, 1, 0, 8), ValueError, "input"),
+        (np.zeros((1, 1, 8, 8)), TypeError, "input"),
+    ],
+)
+def test_bad_input(bad, exc, match):
+    with pytest.raises(exc, match=match):
+        hybrid_median_blur(bad)
+
+
+@pytest.mark.parametrize("k, exc", [(4, ValueError), (1, ValueError), (-3, ValueError), (0, ValueError), (3.0, TypeError), ("5", TypeError), (True, TypeError)])
+def test_bad_kernel_size(k, exc):
+    with pytest.raises(exc, match="kernel_size"):
+        hybrid_median_blur(torch.zeros(1, 1, 8, 8), k)
+    with pytest.raises(exc, match="kernel_size"):
+        HybridMedianBlur(k)
