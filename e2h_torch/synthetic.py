@@ -105,3 +105,53 @@ def composite(background: torch.Tensor, coverage: torch.Tensor, colour: Sequence
         raise ValueError(f"colour has {c.shape[0]} values but background has {background.shape[0]} channels")
     a = coverage.to(background.dtype)[None]
     return background * (1 - a) + c * a
+
+
+def fiducial_frame(
+    height: int = 720,
+    width: int = 1280,
+    *,
+    red: Sequence[float] = (700.4, 330.7),
+    blue: Sequence[float] = (560.2, 390.1),
+    radius: float = 25.0,
+    noise_sigma: float = 3.0,
+    seed: int = 0,
+) -> torch.Tensor:
+    """A synthetic ceiling-camera frame: machine bed, clutter and the red/blue target.
+
+    A textured grey bed with T-slots and dark bolt heads, a white paper sheet
+    with a red and a blue disk (anti-aliased, sub-pixel centres), Gaussian
+    sensor noise of ``noise_sigma`` grey levels.
+
+    Args:
+        height, width: frame size in pixels.
+        red, blue: disk centres (x, y) in pixels.
+        radius: disk radius in pixels.
+        noise_sigma: sensor noise in grey levels (0..255 scale).
+        seed: random seed.
+
+    Returns:
+        (3, H, W) uint8 RGB tensor.
+    """
+    g = torch.Generator().manual_seed(seed)
+    bed = 0.42 + 0.04 * smooth_texture(height, width, scale=6.0, generator=g)[0]
+    img = bed.expand(3, height, width).clone()
+    for y in range(height // 8, height, height // 4):  # T-slots
+        img[:, max(0, y - 6) : y + 6] *= 0.45
+    rng = torch.Generator().manual_seed(seed + 1)
+    for _ in range(12):  # bolt heads
+        bx = float(torch.rand(1, generator=rng)) * width
+        by = float(torch.rand(1, generator=rng)) * height
+        img = composite(img, disk_coverage(height, width, bx, by, 9.0), (0.15, 0.15, 0.16))
+    cx = 0.5 * (red[0] + blue[0])
+    cy = 0.5 * (red[1] + blue[1])
+    half = 3.2 * radius + 0.5 * max(abs(red[0] - blue[0]), abs(red[1] - blue[1]))
+    paper = torch.zeros(height, width, dtype=torch.float64)
+    y0, y1 = int(max(0, cy - half)), int(min(height, cy + half))
+    x0, x1 = int(max(0, cx - half)), int(min(width, cx + half))
+    paper[y0:y1, x0:x1] = 1.0
+    img = composite(img, paper, (0.92, 0.92, 0.90))
+    img = composite(img, disk_coverage(height, width, red[0], red[1], radius), (0.85, 0.12, 0.10))
+    img = composite(img, disk_coverage(height, width, blue[0], blue[1], radius), (0.10, 0.20, 0.80))
+    img = img * 255.0 + noise_sigma * torch.randn(img.shape, generator=g, dtype=torch.float64)
+    return img.round().clamp(0, 255).to(torch.uint8)
