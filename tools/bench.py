@@ -1,0 +1,240 @@
+#!/usr/bin/env python
+"""Side-by-side benchmark of e2h_torch stages against their peers.
+
+Every case runs in this one process on the same 720x1280 frames (synthetic
+ceiling-camera frames, see ``e2h_torch.synthetic.fiducial_frame``); each
+figure is the median of ``--repeat`` timed calls after a warm-up call.
+Ratios are "ours / peer" in time (below 1 means faster than the peer).
+
+    python tools/bench.py                         # all stages, batch 1 and 8
+    python tools/bench.py --stages median --memory --json bench.json
+
+Peak memory (``--memory``) is measured in a fresh subprocess per case: the
+peak resident set size during one call, minus the resident size before it,
+minus the output itself, in MB and in multiples of the input's size.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+import torch
+
+
+@dataclass
+class Case:
+    stage: str
+    name: str
+    ours: bool
+    batch: int
+    run: Callable[[], object]
+    note: str = ""
+    ms_per_frame: float = float("nan")
+    extra: Dict[str, float] = field(default_factory=dict)
+
+
+def timed(fn: Callable[[], object], repeat: int, device: torch.device) -> float:
+    """Median wall time of one call in ms (synchronising accelerators)."""
+
+    def sync() -> None:
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    fn()
+    sync()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e3
+
+
+def make_frames(batch: int) -> np.ndarray:
+    from e2h_torch.synthetic import fiducial_frame
+
+    frames = []
+    for i in range(batch):
+        f = fiducial_frame(red=(700.4 + 3 * i, 330.7), blue=(560.2, 390.1 + 2 * i), seed=i)
+        frames.append(f.permute(1, 2, 0).numpy())
+    return np.stack(frames)  # (B, H, W, 3) RGB uint8
+
+
+def median_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    import cv2
+    import kornia
+
+    from e2h_torch import hybrid_median_blur
+
+    b = frames.shape[0]
+    x8 = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous().to(device)
+    xf = x8.float() / 255.0
+    cases = [
+        Case("median", "e2h hybrid_median_blur k=5 uint8", True, b, lambda: hybrid_median_blur(x8, 5)),
+        Case("median", "e2h hybrid_median_blur k=5 float32", True, b, lambda: hybrid_median_blur(xf, 5)),
+        Case("median", "e2h hybrid_median_blur k=3 uint8", True, b, lambda: hybrid_median_blur(x8, 3)),
+        Case("median", "e2h hybrid_median_blur k=7 uint8", True, b, lambda: hybrid_median_blur(x8, 7)),
+    ]
+    if device.type == "cpu":
+        cases.append(Case("median", "cv2.medianBlur 5 uint8", False, b, lambda: [cv2.medianBlur(f, 5) for f in frames]))
+    if b == 1:  # kornia's median unfolds 25 values per pixel: ~2 GB at batch 8
+        cases.append(Case("median", "kornia median_blur 5x5 float32", False, b, lambda: kornia.filters.median_blur(xf, 5)))
+    return cases
+
+
+def canny_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    import cv2
+    import kornia
+
+    try:
+        from e2h_torch import canny
+    except ImportError:
+        return []
+    b = frames.shape[0]
+    grey = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames])
+    g8 = torch.from_numpy(grey)[:, None].contiguous().to(device)
+    gf = g8.float() / 255.0
+    # cv2 thresholds 50 / 100 on the unnormalised Sobel of 0..255 images are
+    # 50 / (8 * 255) and 100 / (8 * 255) in e2h_torch's units.
+    lo, hi = 50.0, 100.0
+    elo, ehi = lo / (8 * 255), hi / (8 * 255)
+    cases = [
+        Case("canny", "e2h canny sigma=0 uint8", True, b, lambda: canny(g8, elo, ehi, sigma=0.0)),
+        Case("canny", "e2h canny sigma=1 uint8", True, b, lambda: canny(g8, elo, ehi, sigma=1.0)),
+    ]
+    if device.type == "cpu":
+        cases += [
+            Case("canny", "cv2.Canny L2 (no blur)", False, b,
+                 lambda: [cv2.Canny(g, lo, hi, L2gradient=True) for g in grey]),
+            Case("canny", "cv2.GaussianBlur s=1 + cv2.Canny L2", False, b,
+                 lambda: [cv2.Canny(cv2.GaussianBlur(g, (7, 7), 1.0), lo, hi, L2gradient=True) for g in grey]),
+        ]
+    cases.append(Case("canny", "kornia canny sigma=1 float32", False, b,
+                      lambda: kornia.filters.canny(gf, elo * 8, ehi * 8, kernel_size=(7, 7), sigma=(1.0, 1.0))))
+    return cases
+
+
+STAGES: Dict[str, Callable[[np.ndarray, torch.device], List[Case]]] = {
+    "median": median_cases,
+    "canny": canny_cases,
+}
+
+# Cases whose peak memory --memory measures, as code run in a subprocess.
+MEMORY_SNIPPETS = {
+    "e2h hybrid_median_blur k=5 uint8": "from e2h_torch import hybrid_median_blur as f; x = X8; run = lambda: f(x, 5)",
+    "e2h hybrid_median_blur k=5 float32": "from e2h_torch import hybrid_median_blur as f; x = X8.float() / 255; run = lambda: f(x, 5)",
+    "cv2.medianBlur 5 uint8": "import cv2; fr = X8.permute(0, 2, 3, 1).contiguous().numpy(); run = lambda: [cv2.medianBlur(a, 5) for a in fr]",
+}
+
+_MEMORY_CHILD = r"""
+import sys, torch
+B = int(sys.argv[1])
+X8 = torch.randint(0, 256, (B, 3, 720, 1280), dtype=torch.uint8)
+{snippet}
+def rss_kb(field):
+    for line in open('/proc/self/status'):
+        if line.startswith(field):
+            return int(line.split()[1])
+run()  # warm-up: imports, caches
+x_bytes = (x.numel() * x.element_size()) if 'x' in dir() else X8.numel()
+with open('/proc/self/clear_refs', 'w') as fh:
+    fh.write('5')  # reset the peak RSS counter
+before = rss_kb('VmRSS')
+out = run()
+peak = rss_kb('VmHWM')
+out_bytes = sum(o.numel() * o.element_size() if hasattr(o, 'numel') else o.nbytes
+                for o in (out if isinstance(out, (list, tuple)) else [out]))
+print((peak - before) * 1024 - out_bytes, x_bytes)
+"""
+
+
+def measure_memory(name: str, batch: int) -> Optional[Dict[str, float]]:
+    snippet = MEMORY_SNIPPETS.get(name)
+    if snippet is None:
+        return None
+    code = _MEMORY_CHILD.replace("{snippet}", snippet)
+    res = subprocess.run([sys.executable, "-c", code, str(batch)], capture_output=True, text=True)
+    if res.returncode != 0:
+        return {"error": res.stderr.strip().splitlines()[-1] if res.stderr else "failed"}
+    extra, x_bytes = (float(v) for v in res.stdout.split())
+    return {"extra_mb": extra / 2**20, "input_mb": x_bytes / 2**20, "extra_in_inputs": extra / x_bytes}
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated, from {', '.join(STAGES)}")
+    p.add_argument("--batch", default="1,8", help="comma-separated batch sizes")
+    p.add_argument("--repeat", type=int, default=7)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: as set)")
+    p.add_argument("--memory", action="store_true", help="also measure peak memory at the largest batch")
+    p.add_argument("--json", default=None, help="write the results to this JSON file")
+    args = p.parse_args(argv)
+
+    import cv2
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+        cv2.setNumThreads(args.threads)
+    device = torch.device(args.device)
+    stages = [s.strip() for s in args.stages.split(",") if s.strip()]
+    for s in stages:
+        if s not in STAGES:
+            p.error(f"unknown stage {s!r}; choose from {', '.join(STAGES)}")
+    batches = [int(v) for v in args.batch.split(",")]
+
+    print(f"# e2h_torch bench: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+          f"torch {torch.__version__} ({torch.get_num_threads()} threads), OpenCV {cv2.__version__} "
+          f"({cv2.getNumThreads()} threads), device {device}")
+    results: List[Case] = []
+    for b in batches:
+        frames = make_frames(b)
+        for s in stages:
+            for case in STAGES[s](frames, device):
+                case.ms_per_frame = timed(case.run, args.repeat, device) / b
+                results.append(case)
+    if args.memory:
+        bmax = max(batches)
+        for case in results:
+            if case.batch == bmax:
+                mem = measure_memory(case.name, bmax)
+                if mem:
+                    case.extra.update(mem)
+
+    for s in stages:
+        for b in batches:
+            rows = [c for c in results if c.stage == s and c.batch == b]
+            if not rows:
+                continue
+            peers = [c for c in rows if not c.ours]
+            print(f"\n## {s}, batch {b}, 720x1280")
+            header = f"{'case':40s} {'ms/frame':>9s} {'fps':>8s}" + "".join(f" {'vs ' + c.name[:22]:>26s}" for c in peers)
+            print(header)
+            for c in rows:
+                line = f"{c.name:40s} {c.ms_per_frame:9.2f} {1e3 / c.ms_per_frame:8.1f}"
+                if c.ours:
+                    line += "".join(f" {c.ms_per_frame / pc.ms_per_frame:25.3f}x" for pc in peers)
+                if "extra_mb" in c.extra:
+                    line += f"   peak extra {c.extra['extra_mb']:.1f} MB = {c.extra['extra_in_inputs']:.2f} x input"
+                print(line)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump([{"stage": c.stage, "name": c.name, "ours": c.ours, "batch": c.batch,
+                        "ms_per_frame": c.ms_per_frame, "fps": 1e3 / c.ms_per_frame, **c.extra} for c in results],
+                      fh, indent=1)
+        print(f"\nwrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
