@@ -7,10 +7,38 @@ average). Pixel centres are at integer coordinates, x = column, y = row.
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
+
+
+def _supersampled(
+    height: int, width: int, bbox: Tuple[float, float, float, float], supersample: int,
+    inside: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], dtype: torch.dtype,
+) -> torch.Tensor:
+    """Coverage of a shape given by ``inside(dx, dy)`` on sub-samples within ``bbox``.
+
+    ``bbox`` is (x_min, x_max, y_min, y_max) in pixels; ``inside`` receives the
+    sub-sample coordinates (x along the last dim, y along the first) and
+    returns a bool tensor.
+    """
+    if supersample < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample}")
+    out = torch.zeros(height, width, dtype=torch.float64)
+    x0 = max(0, int(math.floor(bbox[0] - 1)))
+    x1 = min(width, int(math.ceil(bbox[1] + 2)))
+    y0 = max(0, int(math.floor(bbox[2] - 1)))
+    y1 = min(height, int(math.ceil(bbox[3] + 2)))
+    if x0 >= x1 or y0 >= y1:
+        return out.to(dtype)
+    s = supersample
+    sub = (torch.arange(s, dtype=torch.float64) + 0.5) / s - 0.5
+    xs = (torch.arange(x0, x1, dtype=torch.float64)[:, None] + sub[None, :]).reshape(-1)
+    ys = (torch.arange(y0, y1, dtype=torch.float64)[:, None] + sub[None, :]).reshape(-1)
+    hit = inside(xs[None, :], ys[:, None]).to(torch.float64)
+    out[y0:y1, x0:x1] = hit.view(y1 - y0, s, x1 - x0, s).mean(dim=(1, 3))
+    return out.to(dtype)
 
 
 def disk_coverage(
@@ -38,26 +66,47 @@ def disk_coverage(
     """
     if radius <= 0 or not (0 <= inner_radius < radius):
         raise ValueError(f"need radius > inner_radius >= 0, got radius={radius}, inner_radius={inner_radius}")
-    if supersample < 1:
-        raise ValueError(f"supersample must be >= 1, got {supersample}")
-    out = torch.zeros(height, width, dtype=torch.float64)
-    x0 = max(0, int(math.floor(cx - radius - 1)))
-    x1 = min(width, int(math.ceil(cx + radius + 2)))
-    y0 = max(0, int(math.floor(cy - radius - 1)))
-    y1 = min(height, int(math.ceil(cy + radius + 2)))
-    if x0 >= x1 or y0 >= y1:
-        return out.to(dtype)
-    s = supersample
-    sub = (torch.arange(s, dtype=torch.float64) + 0.5) / s - 0.5
-    xs = (torch.arange(x0, x1, dtype=torch.float64)[:, None] + sub[None, :]).reshape(-1) - cx
-    ys = (torch.arange(y0, y1, dtype=torch.float64)[:, None] + sub[None, :]).reshape(-1) - cy
-    d2 = ys[:, None] ** 2 + xs[None, :] ** 2
-    inside = (d2 <= radius * radius).to(torch.float64)
-    if inner_radius > 0:
-        inside = inside * (d2 > inner_radius * inner_radius).to(torch.float64)
-    cov = inside.view(y1 - y0, s, x1 - x0, s).mean(dim=(1, 3))
-    out[y0:y1, x0:x1] = cov
-    return out.to(dtype)
+
+    def inside(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        d2 = (x - cx) ** 2 + (y - cy) ** 2
+        hit = d2 <= radius * radius
+        return hit & (d2 > inner_radius * inner_radius) if inner_radius > 0 else hit
+
+    bbox = (cx - radius, cx + radius, cy - radius, cy + radius)
+    return _supersampled(height, width, bbox, supersample, inside, dtype)
+
+
+def rectangle_coverage(
+    height: int,
+    width: int,
+    cx: float,
+    cy: float,
+    half_width: float,
+    half_height: float,
+    *,
+    angle_deg: float = 0.0,
+    supersample: int = 4,
+    dtype: torch.dtype = torch.float64,
+) -> torch.Tensor:
+    """Fraction of each pixel covered by a rectangle rotated by ``angle_deg``.
+
+    The angle turns the rectangle's x axis towards +y (image axes, y down).
+
+    Returns:
+        (H, W) tensor of coverage in [0, 1].
+    """
+    if half_width <= 0 or half_height <= 0:
+        raise ValueError(f"half sizes must be > 0, got {half_width}, {half_height}")
+    c, s_ = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
+
+    def inside(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        u = (x - cx) * c + (y - cy) * s_
+        v = -(x - cx) * s_ + (y - cy) * c
+        return (u.abs() <= half_width) & (v.abs() <= half_height)
+
+    ex = abs(half_width * c) + abs(half_height * s_)
+    ey = abs(half_width * s_) + abs(half_height * c)
+    return _supersampled(height, width, (cx - ex, cx + ex, cy - ey, cy + ey), supersample, inside, dtype)
 
 
 def smooth_texture(

@@ -51,3 +51,18 @@ def test_fiducial_frame_colours():
     blue = f[:, 100, 131].int()
     assert red[0] > 180 and red[1] < 80 and red[2] < 80
     assert blue[2] > 160 and blue[0] < 80
+
+
+def test_rotated_rectangle_area_and_orientation():
+    from e2h_torch.synthetic import rectangle_coverage
+
+    r = rectangle_coverage(100, 120, 60.3, 50.2, 30.0, 10.0, angle_deg=30.0, supersample=8)
+    assert float(r.sum()) == pytest.approx(4 * 30 * 10, rel=5e-3)
+    ys, xs = torch.meshgrid(torch.arange(100.0, dtype=torch.float64), torch.arange(120.0, dtype=torch.float64), indexing="ij")
+    m = r.sum()
+    mx, my = (r * xs).sum() / m, (r * ys).sum() / m
+    cxx = (r * (xs - mx) ** 2).sum() / m
+    cyy = (r * (ys - my) ** 2).sum() / m
+    cxy = (r * (xs - mx) * (ys - my)).sum() / m
+    angle = 0.5 * math.degrees(math.atan2(2 * float(cxy), float(cxx - cyy)))
+    assert float(mx) == pytest.approx(60.3, abs=0.01) and angle == pytest.approx(30.0, abs=0.2)
