@@ -1,4 +1,5 @@
 """Input/output at the boundary of the library: video files (and, later, CSV)."""
+from .tables import read_csv, write_csv
 from .video import VideoChunk, VideoError, VideoInfo, VideoReader, probe_video, write_video
 
-__all__ = ["VideoChunk", "VideoError", "VideoInfo", "VideoReader", "probe_video", "write_video"]
+__all__ = ["read_csv", "write_csv", "VideoChunk", "VideoError", "VideoInfo", "VideoReader", "probe_video", "write_video"]

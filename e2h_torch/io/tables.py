@@ -1,0 +1,77 @@
+"""Column tables (dicts of 1-D tensors / arrays) to and from CSV, written atomically."""
+from __future__ import annotations
+
+import csv
+import math
+import os
+from pathlib import Path
+from typing import Dict, Mapping, Sequence, Union
+
+import numpy as np
+import torch
+
+Column = Union[torch.Tensor, np.ndarray, Sequence]
+
+
+def _cell(v: object) -> str:
+    if isinstance(v, (bool, np.bool_)):
+        return "1" if v else "0"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    f = float(v)  # type: ignore[arg-type]
+    if math.isnan(f):
+        return "nan"
+    return repr(round(f, 6)) if abs(f) < 1e12 else repr(f)
+
+
+def write_csv(path: Union[str, os.PathLike], columns: Mapping[str, Column]) -> Path:
+    """Write equal-length columns to ``path`` (temporary file, then rename).
+
+    Booleans are written as 0/1, floats with 6 decimals, NaN as ``nan``.
+
+    Returns:
+        The path written.
+    """
+    p = Path(path)
+    names = list(columns)
+    values = []
+    for n in names:
+        v = columns[n]
+        if isinstance(v, torch.Tensor):
+            v = v.detach().cpu().numpy()
+        values.append(np.asarray(v))
+    lengths = {len(v) for v in values}
+    if len(lengths) > 1:
+        raise ValueError(f"columns have different lengths: {dict(zip(names, (len(v) for v in values)))}")
+    tmp = p.with_name(f".{p.name}.part")
+    try:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(names)
+            for row in zip(*values):
+                w.writerow([_cell(x) for x in row])
+        os.replace(tmp, p)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return p
+
+
+def read_csv(path: Union[str, os.PathLike]) -> Dict[str, np.ndarray]:
+    """Read a CSV written by :func:`write_csv` into float64 (or int64) numpy columns."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"CSV file not found: {p}")
+    with open(p, newline="") as fh:
+        rows = list(csv.reader(fh))
+    if not rows:
+        raise ValueError(f"{p} is empty")
+    names, body = rows[0], rows[1:]
+    out: Dict[str, np.ndarray] = {}
+    for j, n in enumerate(names):
+        try:
+            col = np.array([float(r[j]) for r in body], dtype=np.float64)
+        except (ValueError, IndexError) as exc:
+            raise ValueError(f"{p}: column {n!r} is not numeric ({exc})") from None
+        out[n] = col.astype(np.int64) if col.size and np.all(np.isfinite(col)) and np.all(col == np.round(col)) and n in ("frame",) else col
+    return out

@@ -1,0 +1,102 @@
+#!/usr/bin/env python
+"""Generate synthetic machining videos with ground truth.
+
+Each run is written as ``NAME.mp4`` (H.264, or ``.mkv`` with ``--codec ffv1``
+for lossless), ``NAME.truth.csv`` (columns of
+``e2h_torch.simulation.TRUTH_COLUMNS``: sub-pixel disk centres in pixels,
+radii, theta in degrees, visible fraction of each disk, camera offset) and
+``NAME.yaml`` (the run's configuration).
+
+Examples:
+    python tools/synth.py --out synth --program rotation --duration 4
+    python tools/synth.py --out synth --program shift_rotate --iterations 3 --bump-frame 50
+    python tools/synth.py --out synth --size 640x360 --tool --flicker 0.05 --noise 6 --blur 0.8
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import List, Optional
+
+import yaml
+
+from e2h_torch.io import write_csv, write_video
+from e2h_torch.simulation import PROGRAMS, TRUTH_COLUMNS, RunConfig, config_dict, iteration_configs, render_run
+
+
+def write_run(cfg: RunConfig, out: Path, name: str, *, codec: str = "libx264", crf: int = 18) -> Path:
+    """Render one run and write its video, truth CSV and YAML config. Returns the video path."""
+    out.mkdir(parents=True, exist_ok=True)
+    video = out / (name + (".mkv" if codec == "ffv1" else ".mp4"))
+    truth = {k: [] for k in TRUTH_COLUMNS}
+
+    def chunks():
+        for frames, rows in render_run(cfg):
+            for k in TRUTH_COLUMNS:
+                truth[k].append(rows[k])
+            yield frames
+
+    write_video(video, chunks(), fps=cfg.fps, codec=codec, crf=crf)
+    import torch
+
+    write_csv(out / f"{name}.truth.csv", {k: torch.cat(v) for k, v in truth.items()})
+    (out / f"{name}.yaml").write_text(yaml.safe_dump({**config_dict(cfg), "codec": codec, "crf": crf}))
+    return video
+
+
+def parse_size(text: str):
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, got {text!r}") from None
+    return w, h
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--name", default=None, help="file name stem (default: the program)")
+    p.add_argument("--program", choices=PROGRAMS, default="rotation")
+    p.add_argument("--duration", type=float, default=4.0, help="seconds")
+    p.add_argument("--fps", type=float, default=25.0)
+    p.add_argument("--size", type=parse_size, default=(1280, 720), help="WIDTHxHEIGHT (default 1280x720)")
+    p.add_argument("--iterations", type=int, default=1, help="repeated runs, each with its own camera offset")
+    p.add_argument("--camera", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("DTHETA_DEG", "DX_PX", "DY_PX"))
+    p.add_argument("--bump-frame", type=int, default=None, help="frame of a sudden camera pose change")
+    p.add_argument("--bump", type=float, nargs=3, default=(0.5, 6.0, -4.0), metavar=("DTHETA_DEG", "DX_PX", "DY_PX"))
+    p.add_argument("--vibration", type=float, default=0.0, help="camera vibration amplitude, px")
+    p.add_argument("--noise", type=float, default=2.0, help="sensor noise, grey levels")
+    p.add_argument("--light-drift", type=float, default=0.0)
+    p.add_argument("--flicker", type=float, default=0.0)
+    p.add_argument("--blur", type=float, default=0.0, help="optical blur sigma, px")
+    p.add_argument("--tool", action="store_true", help="a tool passes over the red disk")
+    p.add_argument("--no-distractors", action="store_true")
+    p.add_argument("--codec", choices=("libx264", "ffv1"), default="libx264")
+    p.add_argument("--crf", type=int, default=18, help="x264 quality (lower is better)")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    w, h = args.size
+    s = w / 1280.0
+    try:
+        base = RunConfig(height=h, width=w, fps=args.fps, duration_s=args.duration, program=args.program,
+                         um_per_px=281.25 / s, camera=tuple(args.camera), bump_frame=args.bump_frame,
+                         bump=tuple(args.bump), vibration_px=args.vibration, noise_sigma=args.noise,
+                         light_drift=args.light_drift, flicker=args.flicker, blur_sigma=args.blur, tool=args.tool,
+                         distractors=not args.no_distractors, seed=args.seed)
+    except ValueError as exc:
+        p.error(str(exc))
+    if args.iterations < 1:
+        p.error("--iterations must be >= 1")
+    configs = iteration_configs(base, args.iterations, seed=args.seed)
+    stem = args.name or args.program
+    for k, cfg in enumerate(configs):
+        name = stem if args.iterations == 1 else f"{stem}_{k:02d}"
+        video = write_run(cfg, Path(args.out), name, codec=args.codec, crf=args.crf)
+        print(f"wrote {video} ({cfg.n_frames} frames, camera offset {tuple(round(v, 3) for v in cfg.camera)})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
