@@ -1,12 +1,15 @@
-"""Colour conversions.
+"""Colour: grey conversion, and segmentation of the red and blue ink.
 
-Colour segmentation of the red and blue disks lands here too (tracker issue).
+Segmentation works on chromaticity (normalised RGB), which a change of the
+light's intensity does not move; see :func:`colour_evidence`.
 """
 from __future__ import annotations
 
+from typing import Tuple
+
 import torch
 
-from ._checks import IMAGE_DTYPES, check_image
+from ._checks import IMAGE_DTYPES, check_choice, check_image, check_number
 
 #: ITU-R BT.601 luma weights for (R, G, B), the weights of OpenCV's
 #: ``cv2.cvtColor(..., cv2.COLOR_RGB2GRAY)``.
@@ -44,3 +47,73 @@ def rgb_to_grey(input: torch.Tensor) -> torch.Tensor:
         return x
     r, g, b = x[:, 0:1], x[:, 1:2], x[:, 2:3]
     return BT601_WEIGHTS[0] * r + BT601_WEIGHTS[1] * g + BT601_WEIGHTS[2] * b
+
+
+#: Which chromaticity channel each target colour is, and the two it must beat.
+_COLOUR_CHANNELS = {"red": (0, (1, 2)), "blue": (2, (0, 1))}
+
+
+def chromaticity(input: torch.Tensor, eps: float = 1e-3) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Normalised RGB: each channel divided by R + G + B.
+
+    Chromaticity does not change when the illumination's intensity does (a
+    gain on all channels), which is what uneven, drifting and flickering
+    light mostly is.
+
+    Args:
+        input: (B, 3, H, W) RGB, uint8 or float in [0, 1].
+        eps: added to the sum, so black pixels have a defined (grey) chromaticity.
+
+    Returns:
+        ``(chroma, brightness)``: (B, 3, H, W) chromaticity summing to about one,
+        and (B, 1, H, W) brightness ``(R + G + B) / 3`` in [0, 1]. Float32 for
+        uint8 input, else the input's dtype. Differentiable.
+    """
+    check_image(input, "input", dtypes=IMAGE_DTYPES, channels=(3,))
+    x = to_float_image(input)
+    s = x.sum(dim=1, keepdim=True)
+    return (x + eps / 3) / (s + eps), s / 3
+
+
+def colour_evidence(
+    input: torch.Tensor,
+    colour: str,
+    *,
+    threshold: float = 0.2,
+    softness: float = 0.04,
+    min_brightness: float = 0.06,
+) -> torch.Tensor:
+    """Soft evidence that a pixel shows red (or blue) ink.
+
+    With chromaticity ``(r, g, b)`` (:func:`chromaticity`), the excess of the
+    colour's own channel over the larger of the other two, e.g. for red
+    ``d = r - max(g, b)``, is about 0.7 on red ink, 0.55 on blue ink for blue,
+    and near 0 on white paper, grey metal and black. The evidence is
+
+        ``sigmoid((d - threshold) / softness) * sigmoid((v - min_brightness) / (min_brightness / 4))``
+
+    where ``v`` is the brightness: very dark pixels have no reliable colour.
+
+    Args:
+        input: (B, 3, H, W) RGB, uint8 or float in [0, 1].
+        colour: ``"red"`` or ``"blue"``.
+        threshold: chromaticity excess at which the evidence is 0.5.
+        softness: width of the transition (> 0); smaller is sharper.
+        min_brightness: brightness (0..1) below which colour is not trusted.
+
+    Returns:
+        (B, 1, H, W) evidence in [0, 1]; float32 for uint8 input, else the
+        input's dtype. Differentiable in the input and in the parameters
+        (when given as tensors).
+    """
+    check_choice(colour, "colour", tuple(_COLOUR_CHANNELS))
+    for name, v in (("threshold", threshold), ("softness", softness), ("min_brightness", min_brightness)):
+        if not isinstance(v, torch.Tensor):
+            check_number(v, name, minimum=0.0, strict=name != "threshold")
+    chroma, brightness = chromaticity(input)
+    own, others = _COLOUR_CHANNELS[colour]
+    excess = chroma[:, own : own + 1] - torch.maximum(chroma[:, others[0] : others[0] + 1],
+                                                      chroma[:, others[1] : others[1] + 1])
+    ink = torch.sigmoid((excess - threshold) / softness)
+    lit = torch.sigmoid((brightness - min_brightness) / (min_brightness / 4))
+    return ink * lit

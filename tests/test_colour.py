@@ -32,3 +32,51 @@ def test_grey_passthrough_and_float_dtype():
 def test_bad_input(bad, exc):
     with pytest.raises(exc, match="input"):
         rgb_to_grey(bad)
+
+
+def _patches():
+    # red ink, blue ink, white paper, grey bed, black, under three light levels
+    base = torch.tensor([[0.80, 0.10, 0.09], [0.08, 0.18, 0.72], [0.93, 0.93, 0.91], [0.45, 0.45, 0.46],
+                         [0.02, 0.01, 0.02]])
+    gains = torch.tensor([0.5, 1.0, 1.2])
+    px = (base[None] * gains[:, None, None]).clamp(0, 1)  # (3 gains, 5 patches, 3)
+    return px.permute(2, 0, 1)[None]  # (1, 3, 3, 5)
+
+
+def test_colour_evidence_separates_inks_under_any_light():
+    from e2h_torch.colour import colour_evidence
+
+    x = _patches()
+    red = colour_evidence(x, "red")[0, 0]
+    blue = colour_evidence(x, "blue")[0, 0]
+    assert (red[:, 0] > 0.95).all() and (blue[:, 1] > 0.95).all()
+    assert (red[:, 1:] < 0.05).all() and (blue[:, [0, 2, 3, 4]] < 0.05).all()
+
+
+def test_chromaticity_is_gain_invariant():
+    from e2h_torch.colour import chromaticity
+
+    x = torch.rand(2, 3, 5, 5, dtype=torch.float64) * 0.5 + 0.2
+    c1, v1 = chromaticity(x)
+    c2, v2 = chromaticity(x * 1.7)
+    assert torch.allclose(c1, c2, atol=2e-3) and torch.allclose(v2, v1 * 1.7)
+
+
+def test_colour_evidence_gradients_reach_input_and_parameters():
+    from e2h_torch.colour import colour_evidence
+
+    x = _patches().double().requires_grad_()
+    t = torch.tensor(0.3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a, b: colour_evidence(a, "red", threshold=b, softness=0.2), (x, t))
+
+
+@pytest.mark.parametrize("kwargs, exc, match", [({"colour": "green"}, ValueError, "colour"),
+                                                ({"colour": "red", "softness": 0.0}, ValueError, "softness"),
+                                                ({"colour": "red", "min_brightness": -1.0}, ValueError, "min_brightness")])
+def test_colour_evidence_bad_arguments(kwargs, exc, match):
+    from e2h_torch.colour import colour_evidence
+
+    with pytest.raises(exc, match=match):
+        colour_evidence(torch.zeros(1, 3, 4, 4), **kwargs)
+    with pytest.raises(ValueError, match="input"):
+        colour_evidence(torch.zeros(1, 1, 4, 4), "red")
