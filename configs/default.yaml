@@ -1,5 +1,6 @@
 # e2h_torch default configuration (mirrors e2h_torch.config.DEFAULTS; a test keeps them equal).
-# Copy this file, change what you need, and pass it with --config.
+# Copy this file, change what you need, and pass it with --config. Unknown keys and
+# values of the wrong type are errors.
 
 filter:
   kernel_size: 5          # hybrid median window, odd >= 3
@@ -12,3 +13,31 @@ edges:
   high_threshold: 0.1
   sigma: 1.0              # Gaussian smoothing in pixels before the gradients
   relative: false
+
+colour:
+  # Ink evidence = sigmoid((excess - threshold) / softness), where excess is the
+  # chromaticity of the ink's channel minus the larger of the other two.
+  red: {threshold: 0.2, softness: 0.04}
+  blue: {threshold: 0.2, softness: 0.04}
+  min_brightness: 0.06    # darker pixels (0..1) have no trusted colour
+
+fiducial:
+  radius_range: [15.0, 35.0]   # disk radius in px at full resolution
+  coarse_to_fine: true         # detect downsampled, refine in full-resolution crops
+  downsample: 2
+  min_score: 0.35              # about the visible fraction of the perimeter
+  refine_on: luma              # luma or colour: the image the sub-pixel fit uses
+  fine_radius_margin: 3.0      # px around the coarse radius
+  sigma: 1.0                   # edge smoothing, px
+  low_threshold: 0.05          # Canny on the evidence maps
+  high_threshold: 0.12
+  luma_low_threshold: 0.02     # Canny on luma in the fine stage
+  luma_high_threshold: 0.05
+
+calibration:
+  um_per_px: 281.25            # 360 mm across 1280 px
+  target_distance_mm: null     # if set, derive the scale from the target instead
+
+video:
+  backend: auto                # auto, pyav or opencv
+  batch_size: 32               # frames per batch through the detector

@@ -2,6 +2,7 @@
 
 Subcommands:
     demo    run the pipeline's stages on a generated frame and write PNGs.
+    track   track the red/blue fiducial through a video: DIR/tracks.csv.
 """
 from __future__ import annotations
 
@@ -37,7 +38,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    device = torch.device(args.device)
+    device = _device(args.device)
 
     frame = fiducial_frame(noise_sigma=8.0, seed=args.seed)[None].to(device)  # (1, 3, H, W) uint8
     # Salt-and-pepper specks, the kind of noise a median filter removes.
@@ -67,6 +68,52 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_track(args: argparse.Namespace) -> int:
+    """Track the fiducial through a video and write DIR/tracks.csv."""
+    from .config import load_config
+    from .io import VideoError
+    from .tracking import track_video
+
+    cfg = load_config(args.config)
+    if args.batch_size is not None:
+        if args.batch_size < 1:
+            raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+        cfg["video"]["batch_size"] = args.batch_size
+    device = _device(args.device)
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    try:
+        track = track_video(args.video, config=cfg, device=device, progress=None if not args.quiet else False)
+    except VideoError as exc:
+        raise ValueError(str(exc)) from None
+    dt = time.perf_counter() - t0
+    out.mkdir(parents=True, exist_ok=True)
+    track.to_csv(out / "tracks.csv")
+    s = track.summary()
+    print(f"{args.video}: {s['frames']} frames in {dt:.1f} s ({s['frames'] / max(dt, 1e-9):.1f} fps on {device}); "
+          f"red found in {100 * s['found_red']:.1f}%, blue in {100 * s['found_blue']:.1f}% of frames; "
+          f"mean theta {s['theta_mean_deg']:.3f} deg; red-blue distance {s['distance_px']:.2f} px "
+          f"({track.calibration.to_mm(s['distance_px']):.3f} mm at {track.calibration.um_per_px:g} um/px)")
+    print(f"wrote {out / 'tracks.csv'}")
+    if track.error:
+        print(f"e2h-torch track: error: {track.error} (the {s['frames']} frames before it are in tracks.csv)",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def _device(name: str) -> torch.device:
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"--device: unknown device {name!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: CUDA is not available on this machine")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError("--device mps: MPS is not available on this machine")
+    return dev
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="e2h-torch", description="Eye-to-hand camera pose drift detection and correction.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -76,6 +123,14 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=cmd_demo)
+    t = sub.add_parser("track", help="track the red/blue fiducial through a video, write DIR/tracks.csv")
+    t.add_argument("video", help="video file")
+    t.add_argument("--out", required=True, help="output folder (created if missing)")
+    t.add_argument("--config", default=None, help="YAML config overriding configs/default.yaml values")
+    t.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, mps ...")
+    t.add_argument("--batch-size", type=int, default=None, help="frames per batch (default: config video.batch_size)")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=cmd_track)
     return p
 
 

@@ -25,7 +25,67 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
         "sigma": 1.0,
         "relative": False,
     },
+    "colour": {
+        # Chromaticity excess (own channel minus the larger other one) at which the
+        # ink evidence is 0.5, and the width of the transition.
+        "red": {"threshold": 0.2, "softness": 0.04},
+        "blue": {"threshold": 0.2, "softness": 0.04},
+        # Brightness (0..1) below which colour is not trusted.
+        "min_brightness": 0.06,
+    },
+    "fiducial": {
+        # Disk radius range in pixels at full resolution.
+        "radius_range": [15.0, 35.0],
+        "coarse_to_fine": True,
+        "downsample": 2,
+        # Minimum score (about the visible fraction of the perimeter) of a found disk.
+        "min_score": 0.35,
+        "refine_on": "luma",
+        "fine_radius_margin": 3.0,
+        "sigma": 1.0,
+        "low_threshold": 0.05,
+        "high_threshold": 0.12,
+        "luma_low_threshold": 0.02,
+        "luma_high_threshold": 0.05,
+    },
+    "calibration": {
+        # Micrometres per pixel; the seed camera: 360 mm across 1280 px.
+        "um_per_px": 281.25,
+        # If set, the scale is derived from the target's red-to-blue distance in mm
+        # (median over the tracked frames) instead.
+        "target_distance_mm": None,
+    },
+    "video": {
+        # Decoder: auto (PyAV if installed, else OpenCV), pyav or opencv.
+        "backend": "auto",
+        # Frames per batch through the detector.
+        "batch_size": 32,
+    },
 }
+
+
+def _check_type(value: Any, default: Any, name: str) -> None:
+    """The value must have the default's type (ints pass for floats; None defaults take numbers)."""
+    if default is None:
+        ok = value is None or (isinstance(value, (int, float)) and not isinstance(value, bool))
+        expected = "a number or null"
+    elif isinstance(default, bool):
+        ok, expected = isinstance(value, bool), "true or false"
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        expected = "a number"
+    elif isinstance(default, int):
+        ok, expected = isinstance(value, int) and not isinstance(value, bool), "an integer"
+    elif isinstance(default, str):
+        ok, expected = isinstance(value, str), "a string"
+    elif isinstance(default, list):
+        ok = isinstance(value, list) and len(value) == len(default) and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+        expected = f"a list of {len(default)} numbers"
+    else:
+        ok, expected = True, ""
+    if not ok:
+        raise ValueError(f"config key {name!r} must be {expected}, got {value!r}")
 
 
 def _merge(base: Dict[str, Any], override: Dict[str, Any], where: str) -> Dict[str, Any]:
@@ -34,11 +94,13 @@ def _merge(base: Dict[str, Any], override: Dict[str, Any], where: str) -> Dict[s
         if key not in base:
             known = ", ".join(sorted(base))
             raise ValueError(f"unknown config key {where}{key!r}; known keys: {known}")
-        if isinstance(base[key], dict):
+        default = base[key]
+        if isinstance(default, dict):
             if not isinstance(value, dict):
                 raise ValueError(f"config key {where}{key!r} must be a mapping, got {type(value).__name__}")
-            out[key] = _merge(base[key], value, f"{where}{key}.")
+            out[key] = _merge(default, value, f"{where}{key}.")
         else:
+            _check_type(value, default, f"{where}{key}")
             out[key] = value
     return out
 

@@ -1,0 +1,299 @@
+"""Stage 4: the red/blue fiducial, per frame.
+
+:class:`FiducialDetector` turns frames (T, 3, H, W) into the target's pose:
+
+1. hybrid median filter (uint8 stays uint8);
+2. colour evidence of red and blue ink (:func:`~e2h_torch.colour.colour_evidence`,
+   chromaticity based, so intensity changes of the light do not move it);
+3. *coarse*: Canny edges of each evidence map and the two-stage circular
+   Hough transform (``polarity="bright"``: the ink is the bright side), on
+   frames downsampled by ``downsample`` (area average); per frame and colour,
+   the best-scoring circle is the disk, if its score (about the visible
+   fraction of its perimeter) reaches ``min_score``;
+4. *fine*: a crop around each coarse circle at full resolution, batched over
+   all frames and both colours; Canny edges of the crop's luma (``refine_on=
+   "luma"``, the sharpest signal: chroma is subsampled by video codecs) or of
+   its colour evidence (``"colour"``), and a Hough transform restricted to
+   radii within ``fine_radius_margin`` of the coarse radius whose least-squares
+   circle fit gives the sub-pixel centre and radius;
+5. ``theta_deg = atan2(y_red - y_blue, x_red - x_blue)`` in degrees.
+
+``coarse_to_fine=False`` runs step 3 at full resolution (``downsample`` is
+ignored); step 4 is the same. Missing disks have NaN coordinates, radius and
+score 0 and ``found`` False; ``theta_deg`` is NaN unless both are found.
+
+Conventions: x = column, y = row, pixels, the top-left pixel's centre is (0, 0).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Dict, Mapping, NamedTuple, Optional, Sequence, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ._checks import IMAGE_DTYPES, check_choice, check_image, check_number
+from .colour import colour_evidence, rgb_to_grey, to_float_image
+from .edges import edge_features
+from .filters import hybrid_median_blur
+from .hough import hough_circles_from_gradients, unit_edge_strength
+
+__all__ = ["FiducialResult", "FiducialDetector", "ColourSegmenter"]
+
+COLOURS = ("red", "blue")
+
+
+class FiducialResult(NamedTuple):
+    """Per-frame pose of the target (T frames; index 0 = red, 1 = blue).
+
+    Attributes:
+        red: (T, 2) centre (x, y) of the red disk, px; NaN if not found.
+        blue: (T, 2) centre of the blue disk, px; NaN if not found.
+        radius: (T, 2) radii (red, blue), px; NaN if not found.
+        theta_deg: (T,) ``atan2(y_red - y_blue, x_red - x_blue)`` in degrees,
+            NaN unless both disks are found.
+        found: (T, 2) bool.
+        score: (T, 2) detection score (about the visible fraction of the
+            perimeter times the ink's contrast); 0 if not found.
+    """
+
+    red: torch.Tensor
+    blue: torch.Tensor
+    radius: torch.Tensor
+    theta_deg: torch.Tensor
+    found: torch.Tensor
+    score: torch.Tensor
+
+
+class ColourSegmenter(nn.Module):
+    """Red and blue ink evidence with learnable parameters.
+
+    Args:
+        red, blue: ``{"threshold": ..., "softness": ...}`` of
+            :func:`~e2h_torch.colour.colour_evidence` per colour.
+        min_brightness: brightness below which colour is not trusted.
+
+    Shape:
+        - Input: (B, 3, H, W) RGB, uint8 or float in [0, 1].
+        - Output: (B, 2, H, W) evidence of red (channel 0) and blue (channel 1).
+    """
+
+    def __init__(self, red: Optional[Mapping[str, float]] = None, blue: Optional[Mapping[str, float]] = None,
+                 min_brightness: float = 0.06) -> None:
+        super().__init__()
+        red = dict(red or {"threshold": 0.2, "softness": 0.04})
+        blue = dict(blue or {"threshold": 0.2, "softness": 0.04})
+        for name, p in (("red", red), ("blue", blue)):
+            check_number(p.get("threshold"), f"{name}.threshold", minimum=0.0)
+            check_number(p.get("softness"), f"{name}.softness", minimum=0.0, strict=True)
+        check_number(min_brightness, "min_brightness", minimum=0.0, strict=True)
+        self.threshold = nn.Parameter(torch.tensor([float(red["threshold"]), float(blue["threshold"])]))
+        # Softness is kept positive through its logarithm.
+        self.log_softness = nn.Parameter(torch.log(torch.tensor([float(red["softness"]), float(blue["softness"])])))
+        self.register_buffer("min_brightness", torch.tensor(float(min_brightness)))
+
+    def forward(self, input: torch.Tensor) -> torch.Tensor:
+        soft = self.log_softness.exp()
+        maps = [colour_evidence(input, c, threshold=self.threshold[i], softness=soft[i],
+                                min_brightness=float(self.min_brightness)) for i, c in enumerate(COLOURS)]
+        return torch.cat(maps, dim=1)
+
+
+def _area_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
+    if factor == 1:
+        return x
+    h, w = x.shape[-2:]
+    x = x[..., : h - h % factor, : w - w % factor]
+    return F.avg_pool2d(x, factor)
+
+
+def _crops(images: torch.Tensor, owner: torch.Tensor, centres: torch.Tensor, size: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Square crops of ``size`` around ``centres``, kept inside the image where possible.
+
+    Args:
+        images: (T, C, H, W).
+        owner: (N,) frame index of each crop.
+        centres: (N, 2) approximate centres (x, y), px (finite).
+
+    Returns:
+        ``(crops (N, C, size, size), origins (N, 2))``: the crop's top-left
+        pixel (x0, y0) in the image; pixels beyond the border replicate it.
+    """
+    t, c, h, w = images.shape
+    half = size // 2
+    ix = centres[:, 0].round().long() - half
+    iy = centres[:, 1].round().long() - half
+    ix = ix.clamp(0, max(0, w - size)) if w >= size else ix
+    iy = iy.clamp(0, max(0, h - size)) if h >= size else iy
+    ar = torch.arange(size, device=images.device)
+    xs = (ix[:, None] + ar).clamp(0, w - 1)  # (N, S)
+    ys = (iy[:, None] + ar).clamp(0, h - 1)
+    crops = images[owner[:, None, None], :, ys[:, :, None], xs[:, None, :]]  # (N, S, S, C)
+    return crops.permute(0, 3, 1, 2), torch.stack([ix, iy], dim=1).to(centres.dtype)
+
+
+class FiducialDetector(nn.Module):
+    """Red and blue disks in frames, batched over time.
+
+    Args:
+        radius_range: (r_min, r_max) disk radius in pixels at full resolution.
+        kernel_size: hybrid median window (odd >= 3), or 0 for no filter.
+        coarse_to_fine: detect on a downsampled frame, refine in full-resolution crops.
+        downsample: the coarse stage's factor (integer >= 1).
+        min_score: minimum Hough score of a disk (about the visible fraction
+            of its perimeter); below it the disk is reported missing.
+        refine_on: ``"luma"`` or ``"colour"`` (which image the fine circle fit uses).
+        fine_radius_margin: the fine stage searches radii within this many
+            pixels of the coarse radius.
+        sigma: Gaussian sigma (px) of the edge detector, at each stage's resolution.
+        low_threshold, high_threshold: Canny thresholds on the evidence maps
+            (evidence per pixel).
+        luma_low_threshold, luma_high_threshold: Canny thresholds on luma in
+            the fine stage (intensity per pixel).
+        segmenter: a :class:`ColourSegmenter` (default parameters if None).
+
+    Shape:
+        - Input: (T, 3, H, W) RGB frames, uint8 or float in [0, 1], any device.
+        - Output: :class:`FiducialResult` with tensors on the input's device.
+    """
+
+    def __init__(
+        self,
+        radius_range: Sequence[float] = (15.0, 35.0),
+        *,
+        kernel_size: int = 5,
+        coarse_to_fine: bool = True,
+        downsample: int = 2,
+        min_score: float = 0.35,
+        refine_on: str = "luma",
+        fine_radius_margin: float = 3.0,
+        sigma: float = 1.0,
+        low_threshold: float = 0.05,
+        high_threshold: float = 0.12,
+        luma_low_threshold: float = 0.02,
+        luma_high_threshold: float = 0.05,
+        segmenter: Optional[ColourSegmenter] = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(radius_range, (tuple, list)) or len(radius_range) != 2:
+            raise ValueError(f"radius_range must be (r_min, r_max), got {radius_range!r}")
+        r_min, r_max = (float(check_number(v, "radius_range", minimum=0.0, strict=True)) for v in radius_range)
+        if r_min > r_max:
+            raise ValueError(f"radius_range must have r_min <= r_max, got {radius_range}")
+        if kernel_size != 0:
+            from ._checks import check_odd_kernel_size
+
+            check_odd_kernel_size(kernel_size, "kernel_size")
+        check_number(downsample, "downsample", minimum=1, integer=True)
+        check_number(min_score, "min_score", minimum=0.0)
+        check_choice(refine_on, "refine_on", ("luma", "colour"))
+        check_number(fine_radius_margin, "fine_radius_margin", minimum=0.0, strict=True)
+        check_number(sigma, "sigma", minimum=0.0)
+        for n, v in (("low_threshold", low_threshold), ("high_threshold", high_threshold),
+                     ("luma_low_threshold", luma_low_threshold), ("luma_high_threshold", luma_high_threshold)):
+            check_number(v, n, minimum=0.0)
+        if low_threshold > high_threshold or luma_low_threshold > luma_high_threshold:
+            raise ValueError("low thresholds must not exceed the high ones")
+        if not isinstance(coarse_to_fine, bool):
+            raise TypeError(f"coarse_to_fine must be a bool, got {type(coarse_to_fine).__name__}")
+        self.radius_range = (r_min, r_max)
+        self.kernel_size = kernel_size
+        self.coarse_to_fine = coarse_to_fine
+        self.downsample = int(downsample) if coarse_to_fine else 1
+        self.min_score = float(min_score)
+        self.refine_on = refine_on
+        self.fine_radius_margin = float(fine_radius_margin)
+        self.sigma = float(sigma)
+        self.low_threshold, self.high_threshold = float(low_threshold), float(high_threshold)
+        self.luma_low_threshold, self.luma_high_threshold = float(luma_low_threshold), float(luma_high_threshold)
+        self.segmenter = segmenter if segmenter is not None else ColourSegmenter()
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> "FiducialDetector":
+        """Build from a config dict (see :mod:`e2h_torch.config`)."""
+        f = dict(config["fiducial"])
+        seg = config["colour"]
+        segmenter = ColourSegmenter(seg["red"], seg["blue"], seg["min_brightness"])
+        return cls(tuple(f.pop("radius_range")), kernel_size=config["filter"]["kernel_size"], segmenter=segmenter, **f)
+
+    def extra_repr(self) -> str:
+        return (f"radius_range={self.radius_range}, kernel_size={self.kernel_size}, "
+                f"coarse_to_fine={self.coarse_to_fine}, downsample={self.downsample}, refine_on={self.refine_on!r}")
+
+    # ------------------------------------------------------------------ stages
+    def _hough(self, evidence_or_grey: torch.Tensor, radius_range: Tuple[float, float], polarity: str,
+               low: float, high: float, k: int, threshold: float) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        f = edge_features(evidence_or_grey, low, high, self.sigma)
+        res = hough_circles_from_gradients(f.magnitude, f.gx, f.gy, radius_range, edges=f.edges, max_circles=k,
+                                           threshold=threshold, polarity=polarity,
+                                           strength_unit=unit_edge_strength(self.sigma), edge_sigma=self.sigma)
+        return res.circles, res.score, res.valid
+
+    def forward(self, frames: torch.Tensor) -> FiducialResult:
+        check_image(frames, "frames", dtypes=IMAGE_DTYPES, channels=(3,))
+        t, _, h, w = frames.shape
+        dev = frames.device
+        fdt = frames.dtype if frames.is_floating_point() and frames.dtype == torch.float64 else torch.float32
+        if t == 0:
+            z2 = torch.zeros(0, 2, dtype=fdt, device=dev)
+            return FiducialResult(z2, z2.clone(), z2.clone(), torch.zeros(0, dtype=fdt, device=dev),
+                                  torch.zeros(0, 2, dtype=torch.bool, device=dev), z2.clone())
+        x = hybrid_median_blur(frames, self.kernel_size) if self.kernel_size else frames
+        xf = to_float_image(x, fdt)
+        if xf.dtype != fdt:
+            xf = xf.to(fdt)
+        r_min, r_max = self.radius_range
+
+        # Coarse: both colours of all frames in one batch (2T, 1, h, w).
+        f = self.downsample
+        evidence = self.segmenter(_area_downsample(xf, f))  # (T, 2, h, w)
+        ev = evidence.reshape(2 * t, 1, *evidence.shape[-2:])
+        circles, score, valid = self._hough(ev, (r_min / f, r_max / f), "bright", self.low_threshold,
+                                            self.high_threshold, k=2, threshold=self.min_score)
+        best = circles[:, 0] * f  # (2T, 3)
+        best = best + torch.tensor([(f - 1) / 2, (f - 1) / 2, 0.0], dtype=best.dtype, device=dev)  # pixel centres
+        found = valid[:, 0] & (score[:, 0] >= self.min_score)
+        best_score = score[:, 0]
+
+        # Fine: full-resolution crops around the coarse circles that were found.
+        idx = found.nonzero().squeeze(1)
+        if idx.numel() > 0:
+            m = self.fine_radius_margin
+            size = 2 * int(math.ceil(r_max + m + 3 * self.sigma + 4)) + 1
+            owner = idx // 2
+            src = xf if self.refine_on == "luma" else None
+            if self.refine_on == "luma":
+                crops, origin = _crops(rgb_to_grey(src), owner, best[idx, :2], size)
+                polarity, lo, hi = "both", self.luma_low_threshold, self.luma_high_threshold
+            else:
+                crops_rgb, origin = _crops(xf, owner, best[idx, :2], size)
+                ev_crops = self.segmenter(crops_rgb)
+                colour = (idx % 2).view(-1, 1, 1, 1)
+                crops = torch.where(colour == 0, ev_crops[:, 0:1], ev_crops[:, 1:2])
+                polarity, lo, hi = "bright", self.low_threshold, self.high_threshold
+            # One radius window for all crops: the union of coarse radius +- margin.
+            rc = best[idx, 2]
+            lo_r = max(0.5, float(rc.detach().min()) - m)
+            hi_r = float(rc.detach().max()) + m
+            # The coarse stage decided what is found; the fine stage only locates it.
+            fc, fs, fv = self._hough(crops, (lo_r, hi_r), polarity, lo, hi, k=4, threshold=0.05)
+            local = best[idx, :2] - origin  # coarse centre in crop coordinates
+            d = torch.linalg.vector_norm(fc[..., :2] - local[:, None], dim=-1)
+            dr = (fc[..., 2] - rc[:, None]).abs()
+            ok = fv & (d <= m) & (dr <= m)
+            # Among acceptable fine circles pick the best score; keep the coarse one if none.
+            pick = torch.where(ok, fs, torch.full_like(fs, -1.0)).argmax(dim=1)
+            any_ok = ok.any(dim=1)
+            chosen = fc[torch.arange(idx.numel(), device=dev), pick]
+            refined = torch.cat([chosen[:, :2] + origin, chosen[:, 2:3]], dim=1)
+            best = best.clone()
+            best[idx] = torch.where(any_ok[:, None], refined, best[idx])
+
+        nan = torch.full_like(best, float("nan"))
+        best = torch.where(found[:, None], best, nan).view(t, 2, 3)
+        found = found.view(t, 2)
+        sc = torch.where(found.view(-1), best_score, torch.zeros_like(best_score)).view(t, 2)
+        red, blue = best[:, 0, :2], best[:, 1, :2]
+        theta = torch.rad2deg(torch.atan2(red[:, 1] - blue[:, 1], red[:, 0] - blue[:, 0]))
+        return FiducialResult(red, blue, best[:, :, 2], theta, found, sc)

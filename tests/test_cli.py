@@ -1,0 +1,94 @@
+"""End-to-end tests of the e2h-torch command line."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from e2h_torch.cli import main
+from e2h_torch.io import read_csv, write_video
+from e2h_torch.simulation import RunConfig, render_run
+from e2h_torch.tracking import MM_COLUMNS, TRACK_COLUMNS
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = dict(height=360, width=640, um_per_px=562.5, fps=10.0)
+
+
+@pytest.fixture(scope="module")
+def run_video(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    cfg = RunConfig(program="rotation", duration_s=1.2, noise_sigma=2.0, **SMALL)
+    truth = {}
+    frames = []
+    for f, rows in render_run(cfg, chunk_size=6):
+        frames.append(f)
+        for k, v in rows.items():
+            truth.setdefault(k, []).append(v)
+    video = d / "run.mp4"
+    write_video(video, torch.cat(frames), fps=cfg.fps, crf=12)
+    (d / "small.yaml").write_text("fiducial:\n  radius_range: [8.0, 20.0]\ncalibration:\n  um_per_px: 562.5\n")
+    return video, {k: torch.cat(v) for k, v in truth.items()}, d / "small.yaml"
+
+
+def test_demo_writes_pngs(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path)]) == 0
+    for name in ("demo.png", "demo_input.png", "demo_filtered.png", "demo_edges.png"):
+        assert (tmp_path / name).stat().st_size > 1000
+    out = capsys.readouterr().out
+    assert "edge pixels" in out
+
+
+def test_track_writes_csv_with_accurate_positions(run_video, tmp_path, capsys):
+    video, truth, cfg = run_video
+    assert main(["track", str(video), "--config", str(cfg), "--out", str(tmp_path), "--batch-size", "5", "--quiet"]) == 0
+    t = read_csv(tmp_path / "tracks.csv")
+    header = (tmp_path / "tracks.csv").read_text().splitlines()[0].split(",")
+    assert header[: len(TRACK_COLUMNS)] == list(TRACK_COLUMNS)
+    assert all(c in header for c in MM_COLUMNS)
+    assert len(t["frame"]) == 12 and (t["found_red"] == 1).all() and (t["found_blue"] == 1).all()
+    np.testing.assert_array_equal(t["frame"], np.arange(12))
+    err = np.concatenate([t[c] - truth[c].numpy() for c in ("x_red", "y_red", "x_blue", "y_blue")])
+    assert np.sqrt(np.mean(err ** 2)) < 0.15
+    np.testing.assert_allclose(t["x_red_mm"], t["x_red"] * 0.5625, rtol=1e-5)
+    np.testing.assert_allclose(t["time_s"], np.arange(12) / 10, atol=1e-3)
+    out = capsys.readouterr().out
+    assert "12 frames" in out and "100.0%" in out
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda d: d / "missing.mp4", "not found"),
+    (lambda d: d, "directory"),
+    (lambda d: (d / "notes.mp4").write_text("not a video") and d / "notes.mp4", "notes.mp4"),
+])
+def test_track_bad_inputs_give_one_line_errors(tmp_path, capsys, make, match):
+    out = tmp_path / "out"
+    src = tmp_path / "src"
+    src.mkdir()
+    path = make(src)
+    assert main(["track", str(path), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and match in err[0]
+    assert not (out / "tracks.csv").exists()
+
+
+def test_track_bad_config_and_device(run_video, tmp_path, capsys):
+    video, _, _ = run_video
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("fiducial:\n  downsampel: 2\n")
+    assert main(["track", str(video), "--config", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "downsampel" in capsys.readouterr().err
+    bad.write_text("fiducial:\n  downsample: two\n")
+    assert main(["track", str(video), "--config", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "downsample" in capsys.readouterr().err
+    assert main(["track", str(video), "--device", "nonsense", "--out", str(tmp_path / "o")]) == 2
+    assert "device" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "tracks.csv").exists()
+
+
+def test_console_script_runs():
+    res = subprocess.run([sys.executable, "-m", "e2h_torch.cli", "--help"], capture_output=True, text=True)
+    assert res.returncode == 0 and "track" in res.stdout and "demo" in res.stdout

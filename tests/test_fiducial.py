@@ -1,0 +1,149 @@
+"""FiducialDetector on synthetic frames with known sub-pixel geometry."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from e2h_torch.fiducial import ColourSegmenter, FiducialDetector
+from e2h_torch.simulation import RunConfig, render_run
+
+# 640x360 frames: the seed's camera at half resolution (disk radius ~12.4 px).
+SMALL = dict(height=360, width=640, um_per_px=562.5, fps=10.0)
+RADII = (8.0, 20.0)
+
+
+@pytest.fixture(scope="module")
+def clean_run():
+    cfg = RunConfig(program="rotation", duration_s=0.4, noise_sigma=1.0, camera=(0.3, 1.7, -2.2), **SMALL)
+    frames, truth = next(render_run(cfg, chunk_size=4))
+    return frames, truth
+
+
+def centre_errors(res, truth):
+    e = torch.stack([res.red[:, 0] - truth["x_red"], res.red[:, 1] - truth["y_red"],
+                     res.blue[:, 0] - truth["x_blue"], res.blue[:, 1] - truth["y_blue"]], dim=1)
+    return e
+
+
+@pytest.mark.parametrize("coarse_to_fine", [True, False])
+@pytest.mark.parametrize("refine_on", ["luma", "colour"])
+def test_sub_pixel_centres_radii_and_theta(clean_run, coarse_to_fine, refine_on):
+    frames, truth = clean_run
+    det = FiducialDetector(RADII, coarse_to_fine=coarse_to_fine, refine_on=refine_on)
+    res = det(frames)
+    assert res.found.all()
+    e = centre_errors(res, truth)
+    rmse = float(e.detach().pow(2).mean().sqrt())
+    print(f"coarse_to_fine={coarse_to_fine} refine_on={refine_on}: centre RMSE {rmse:.4f} px")
+    assert rmse < 0.1  # a pixel-quantised detector is off by ~0.3 px RMS
+    assert float((res.radius - truth["r_red"][:, None]).abs().max()) < 0.25
+    assert float((res.theta_deg - truth["theta_deg"]).abs().max()) < 0.1
+    assert res.red.dtype == torch.float32 and res.found.dtype == torch.bool
+    assert (res.score > 0.5).all()
+
+
+def test_missing_disk_is_nan_and_not_found(clean_run):
+    frames, truth = clean_run
+    f = frames[:2].clone()
+    x, y, r = (float(truth[k][0]) for k in ("x_blue", "y_blue", "r_blue"))
+    f[0, :, int(y - r - 3) : int(y + r + 4), int(x - r - 3) : int(x + r + 4)] = 236  # paper over the blue disk
+    res = FiducialDetector(RADII)(f)
+    assert res.found[0].tolist() == [True, False] and res.found[1].tolist() == [True, True]
+    assert torch.isnan(res.blue[0]).all() and math.isnan(float(res.radius[0, 1])) and float(res.score[0, 1]) == 0
+    assert math.isnan(float(res.theta_deg[0])) and not math.isnan(float(res.theta_deg[1]))
+
+
+def test_no_target_no_detection():
+    cfg = RunConfig(program="static", duration_s=0.1, **SMALL)
+    frames, truth = next(render_run(cfg))
+    # Cover the whole target (paper and both disks) with grey bed.
+    lo_x = int(min(truth["x_red"][0], truth["x_blue"][0]) - 60)
+    hi_x = int(max(truth["x_red"][0], truth["x_blue"][0]) + 60)
+    lo_y = int(min(truth["y_red"][0], truth["y_blue"][0]) - 60)
+    hi_y = int(max(truth["y_red"][0], truth["y_blue"][0]) + 60)
+    frames = frames.clone()
+    frames[:, :, lo_y:hi_y, lo_x:hi_x] = 115
+    res = FiducialDetector(RADII)(frames)
+    assert not res.found.any()
+    assert torch.isnan(res.red).all() and torch.isnan(res.theta_deg).all()
+
+
+def test_occlusion_found_when_mostly_visible_never_when_covered():
+    cfg = RunConfig(program="static", duration_s=3.0, tool=True, **SMALL)
+    chunks = list(render_run(cfg, chunk_size=10))
+    frames = torch.cat([c[0] for c in chunks])
+    vis = torch.cat([c[1]["visible_red"] for c in chunks])
+    res = FiducialDetector(RADII)(frames)
+    mostly = vis >= 0.7
+    covered = vis < 0.25
+    assert covered.any() and mostly.sum() > 10
+    assert res.found[mostly, 0].all(), f"missed at visibility {vis[mostly & ~res.found[:, 0]].tolist()}"
+    assert not res.found[covered, 0].any(), f"found at visibility {vis[covered & res.found[:, 0]].tolist()}"
+    assert res.found[:, 1].all()  # blue is never covered
+
+
+def test_batch_consistency(clean_run):
+    frames, _ = clean_run
+    det = FiducialDetector(RADII)
+    full = det(frames)
+    for i in range(frames.shape[0]):
+        one = det(frames[i : i + 1])
+        assert torch.allclose(one.red, full.red[i : i + 1], atol=1e-4)
+        assert torch.allclose(one.blue, full.blue[i : i + 1], atol=1e-4)
+
+
+def test_float_input_and_empty_batch(clean_run):
+    frames, _ = clean_run
+    det = FiducialDetector(RADII)
+    a = det(frames[:1])
+    b = det(frames[:1].float() / 255)
+    assert torch.allclose(a.red, b.red, atol=1e-3)
+    empty = det(frames[:0])
+    assert empty.red.shape == (0, 2) and empty.found.shape == (0, 2) and empty.theta_deg.shape == (0,)
+
+
+def test_gradients_reach_frames_and_segmenter(clean_run):
+    frames, _ = clean_run
+    x = (frames[:1].double() / 255).requires_grad_()
+    det = FiducialDetector(RADII, kernel_size=0).double()
+    res = det(x)
+    loss = res.red.sum() + res.blue.sum() + res.radius.sum()
+    loss.backward()
+    assert x.grad is not None and torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
+
+
+def test_module_moves_and_has_learnable_colour_parameters():
+    det = FiducialDetector(RADII)
+    names = {n for n, _ in det.named_parameters()}
+    assert names == {"segmenter.threshold", "segmenter.log_softness"}
+    assert det.double().segmenter.threshold.dtype == torch.float64
+    assert "coarse_to_fine=True" in repr(det)
+
+
+@pytest.mark.parametrize("kwargs, exc, match", [
+    ({"radius_range": (0.0, 10.0)}, ValueError, "radius_range"),
+    ({"radius_range": (20.0, 10.0)}, ValueError, "radius_range"),
+    ({"radius_range": 5}, ValueError, "radius_range"),
+    ({"kernel_size": 4}, ValueError, "kernel_size"),
+    ({"downsample": 0}, ValueError, "downsample"),
+    ({"refine_on": "hsv"}, ValueError, "refine_on"),
+    ({"coarse_to_fine": "yes"}, TypeError, "coarse_to_fine"),
+])
+def test_bad_arguments(kwargs, exc, match):
+    with pytest.raises(exc, match=match):
+        FiducialDetector(**kwargs)
+
+
+@pytest.mark.parametrize("bad, exc", [(torch.zeros(3, 32, 32, dtype=torch.uint8), ValueError),
+                                      (torch.zeros(1, 1, 32, 32, dtype=torch.uint8), ValueError),
+                                      (torch.zeros(1, 3, 32, 32, dtype=torch.int32), TypeError)])
+def test_bad_frames(bad, exc):
+    with pytest.raises(exc, match="frames"):
+        FiducialDetector(RADII)(bad)
+
+
+def test_segmenter_bad_parameters():
+    with pytest.raises(ValueError, match="red.softness"):
+        ColourSegmenter(red={"threshold": 0.2, "softness": 0.0})
