@@ -10,13 +10,25 @@ runs on any torch device.
 """
 from __future__ import annotations
 
-from .colour import rgb_to_grey
+from .calibration import Calibration
+from .colour import chromaticity, colour_evidence, rgb_to_grey
+from .edges import Canny, EdgeFeatures, canny, edge_features, hysteresis, non_maximum_suppression, sobel_gradients
 from .filters import HybridMedianBlur, hybrid_median_blur
 
 __all__ = [
+    "Calibration",
+    "Canny",
+    "EdgeFeatures",
     "HybridMedianBlur",
+    "canny",
+    "chromaticity",
+    "colour_evidence",
+    "edge_features",
     "hybrid_median_blur",
+    "hysteresis",
+    "non_maximum_suppression",
     "rgb_to_grey",
+    "sobel_gradients",
 ]
 
 __version__ = "0.1.0"

@@ -4,16 +4,46 @@ Conventions: x = column, y = row; ``gx`` is the derivative along x (positive
 where intensity grows to the right), ``gy`` along y (positive where it grows
 downwards). Gradients are true derivatives in intensity units per pixel: the
 3x3 Sobel kernel is divided by 8, so a ramp of slope s gives magnitude s.
+
+Pipeline of :func:`canny` / :func:`edge_features`: grey conversion, Gaussian
+smoothing, Sobel gradients, non-maximum suppression (NMS), two thresholds and
+:func:`hysteresis`. Every step is built from slicing and elementwise ops (no
+convolutions), so one implementation serves the differentiable path and the
+fast path, on any device.
 """
 from __future__ import annotations
 
 import math
-from typing import Tuple
+from typing import List, NamedTuple, Tuple
 
 import torch
+import torch.nn as nn
 import torch.nn.functional as F
 
-from ._checks import FLOAT_DTYPES, check_image, check_number
+from ._checks import FLOAT_DTYPES, IMAGE_DTYPES, check_finite, check_image, check_number, check_same_device
+from ._hysteresis import _run as _hysteresis_run
+from ._hysteresis import hysteresis
+from .colour import rgb_to_grey
+
+__all__ = [
+    "Canny",
+    "EdgeFeatures",
+    "canny",
+    "edge_features",
+    "gaussian_blur",
+    "gaussian_kernel1d",
+    "hysteresis",
+    "non_maximum_suppression",
+    "sobel_gradients",
+]
+
+# Direction sectors of NMS: |gy| < tan(22.5 deg) |gx| is horizontal,
+# |gy| > tan(67.5 deg) |gx| vertical, anything else diagonal (as OpenCV).
+_TAN_22_5 = math.tan(math.pi / 8)
+_TAN_67_5 = math.tan(3 * math.pi / 8)
+
+
+# --------------------------------------------------------------------------- filters
 
 
 def gaussian_kernel1d(sigma: float, truncate: float = 3.0, *, dtype: torch.dtype = torch.float32,
@@ -29,8 +59,42 @@ def gaussian_kernel1d(sigma: float, truncate: float = 3.0, *, dtype: torch.dtype
     return (k / k.sum()).to(dtype=dtype, device=device)
 
 
+def _blur_padded(p: torch.Tensor, sigma: float, truncate: float, border: int) -> torch.Tensor:
+    """Gaussian of an image replicate-padded by ``r + border`` (r: kernel radius; border: 0 or 1).
+
+    Returns the smoothed image with a replicate border of ``border`` pixels,
+    i.e. shape (..., H + 2 border, W + 2 border), in ``p``'s float dtype. The
+    separable kernel is applied with shifted slices (one multiply-add per tap),
+    which on CPU is several times faster than ``conv2d`` with one channel.
+    """
+    taps: List[float] = gaussian_kernel1d(sigma, truncate, dtype=torch.float64).tolist()
+    n = len(taps)
+    h, w = p.shape[-2] - n + 1, p.shape[-1] - n + 1  # H + 2 border, W + 2 border
+    if not p.is_floating_point():
+        p = p.to(torch.float32)
+    acc = p[..., 0:h, :] * taps[0]  # along y
+    for j in range(1, n):
+        acc.add_(p[..., j:j + h, :], alpha=taps[j])
+    out = acc[..., 0:w] * taps[0]  # along x
+    for j in range(1, n):
+        out.add_(acc[..., j:j + w], alpha=taps[j])
+    if border:  # (border is 0 or 1) it must replicate the smoothed image, not smooth the padded one
+        out[..., 0, :] = out[..., 1, :]
+        out[..., -1, :] = out[..., -2, :]
+        out[..., :, 0] = out[..., :, 1]
+        out[..., :, -1] = out[..., :, -2]
+    return out
+
+
+def _radius(sigma: float, truncate: float = 3.0) -> int:
+    return max(1, int(math.ceil(truncate * sigma)))
+
+
 def gaussian_blur(input: torch.Tensor, sigma: float, truncate: float = 3.0) -> torch.Tensor:
     """Separable Gaussian smoothing with replicate border.
+
+    The kernel is :func:`gaussian_kernel1d` (radius ``ceil(truncate * sigma)``,
+    at least 1), applied along y then x with shifted slices.
 
     Args:
         input: (B, C, H, W) float tensor.
@@ -42,16 +106,20 @@ def gaussian_blur(input: torch.Tensor, sigma: float, truncate: float = 3.0) -> t
     """
     check_image(input, "input", dtypes=FLOAT_DTYPES)
     check_number(sigma, "sigma", minimum=0.0)
+    check_number(truncate, "truncate", minimum=0.0)
     if sigma == 0 or input.shape[0] == 0:
         return input
-    b, c, h, w = input.shape
-    k = gaussian_kernel1d(float(sigma), truncate, dtype=input.dtype, device=input.device)
-    r = (k.numel() - 1) // 2
-    x = input.reshape(b * c, 1, h, w)
-    x = F.pad(x, (r, r, r, r), mode="replicate")
-    x = F.conv2d(x, k.view(1, 1, 1, -1))
-    x = F.conv2d(x, k.view(1, 1, -1, 1))
-    return x.reshape(b, c, h, w)
+    r = _radius(float(sigma), float(truncate))
+    return _blur_padded(F.pad(input, (r, r, r, r), mode="replicate"), float(sigma), float(truncate), 0)
+
+
+def _sobel_sums(p: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Unnormalised 3x3 Sobel responses (8 x the derivative) of an image padded by 1."""
+    dx = p[..., :, 2:] - p[..., :, :-2]  # (B, C, H + 2, W)
+    dy = p[..., 2:, :] - p[..., :-2, :]  # (B, C, H, W + 2)
+    sx = (dx[..., :-2, :] + dx[..., 2:, :]).add_(dx[..., 1:-1, :], alpha=2.0)
+    sy = (dy[..., :, :-2] + dy[..., :, 2:]).add_(dy[..., :, 1:-1], alpha=2.0)
+    return sx, sy
 
 
 def sobel_gradients(input: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -67,9 +135,388 @@ def sobel_gradients(input: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         ``(gx, gy)``, each (B, 1, H, W), same dtype. Differentiable.
     """
     check_image(input, "input", dtypes=FLOAT_DTYPES, channels=(1,))
-    p = F.pad(input, (1, 1, 1, 1), mode="replicate")
-    dx = p[:, :, :, 2:] - p[:, :, :, :-2]  # (B, 1, H + 2, W)
-    dy = p[:, :, 2:, :] - p[:, :, :-2, :]  # (B, 1, H, W + 2)
-    gx = (dx[:, :, :-2] + 2.0 * dx[:, :, 1:-1] + dx[:, :, 2:]) * 0.125
-    gy = (dy[:, :, :, :-2] + 2.0 * dy[:, :, :, 1:-1] + dy[:, :, :, 2:]) * 0.125
-    return gx, gy
+    gx, gy = _sobel_sums(F.pad(input, (1, 1, 1, 1), mode="replicate"))
+    return gx * 0.125, gy * 0.125
+
+
+# --------------------------------------------------------------------------- NMS
+
+
+def _nms(mag: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor) -> torch.Tensor:
+    """NMS mask (no checks). ``mag`` may be any increasing function of the magnitude."""
+    return _nms_padded(F.pad(mag, (1, 1, 1, 1)), gx, gy)
+
+
+def _nms_padded(p: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor) -> torch.Tensor:
+    """NMS mask from the magnitude ``p`` with a zero border of 1 pixel (no checks).
+
+    Outside the image the magnitude counts as 0. Along the quantised gradient
+    direction a pixel is kept when it is strictly greater than its neighbour on
+    the upper / left side and greater than or equal to the one on the lower /
+    right side. Each ``>`` is computed once for a pair of pixels and reused by
+    both: ``m >= next`` is ``not (next > m)``.
+    """
+    gt_h = p[..., 1:-1, 1:] > p[..., 1:-1, :-1]  # (H, W+1): m[y, x] > m[y, x-1]
+    gt_v = p[..., 1:, 1:-1] > p[..., :-1, 1:-1]  # (H+1, W): m[y, x] > m[y-1, x]
+    gt_d = p[..., 1:, 1:] > p[..., :-1, :-1]  # (H+1, W+1): m[y, x] > m[y-1, x-1]
+    gt_a = p[..., 1:, :-1] > p[..., :-1, 1:]  # (H+1, W+1): m[y, x-1] > m[y-1, x]
+    # For bools, a > b is a & ~b.
+    keep_h = gt_h[..., :, :-1] > gt_h[..., :, 1:]  # > left, >= right
+    keep_v = gt_v[..., :-1, :] > gt_v[..., 1:, :]  # > up, >= down
+    keep_d = gt_d[..., :-1, :-1] > gt_d[..., 1:, 1:]  # > up-left, >= down-right
+    keep_a = gt_a[..., :-1, 1:] > gt_a[..., 1:, :-1]  # > up-right, >= down-left
+    slope = gy / gx  # +-inf when gx = 0; NaN when both are 0 (then mag = 0: never kept)
+    down_right = slope > 0  # gx, gy of one sign: the gradient points along +x+y or -x-y
+    steep = slope.abs_()
+    horizontal = steep < _TAN_22_5
+    axis = horizontal | (steep > _TAN_67_5)  # horizontal or vertical
+    # select with xor (c ? a : b == b ^ (c & (a ^ b))): fewer passes than and/or/not
+    keep_axis = keep_v ^ (horizontal & (keep_h ^ keep_v))
+    keep_diag = keep_a ^ (down_right & (keep_d ^ keep_a))
+    return keep_diag ^ (axis & (keep_axis ^ keep_diag))
+
+
+def non_maximum_suppression(magnitude: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor) -> torch.Tensor:
+    r"""Non-maximum suppression along the gradient direction, quantised to 4 axes.
+
+    The gradient direction ``atan2(gy, gx)`` is quantised as in OpenCV's Canny:
+    horizontal when :math:`|g_y| < \tan(22.5^\circ)|g_x|` (compare with the
+    left and right neighbours), vertical when
+    :math:`|g_y| > \tan(67.5^\circ)|g_x|` (up and down), otherwise diagonal:
+    up-left / down-right when ``gx`` and ``gy`` have the same sign (y points
+    down), up-right / down-left otherwise. A pixel is kept when its magnitude
+    is **strictly greater** than the neighbour on the upper (for horizontal:
+    left) side and **greater or equal** to the one on the lower (right) side,
+    so of a ridge two pixels wide with equal magnitudes exactly one pixel
+    survives (OpenCV uses the same rule for the horizontal and vertical axes
+    and ``>`` on both sides for the diagonals). The magnitude outside the image
+    counts as 0, so border pixels can be kept (as in OpenCV). For a
+    non-negative magnitude, kept pixels have magnitude > 0; NaN is never kept.
+
+    Args:
+        magnitude: gradient magnitude of shape :math:`(B, 1, H, W)`, float,
+            >= 0 (or any increasing function of it, e.g. its square, which
+            :func:`edge_features` uses).
+        gx: derivative along x (columns), :math:`(B, 1, H, W)`, float.
+        gy: derivative along y (rows), :math:`(B, 1, H, W)`, float.
+
+    Returns:
+        Bool mask of shape :math:`(B, 1, H, W)`. Not differentiable.
+
+    Raises:
+        TypeError: if an argument is not a float tensor.
+        ValueError: on wrong or mismatched shapes or devices.
+    """
+    check_image(magnitude, "magnitude", dtypes=FLOAT_DTYPES, channels=(1,))
+    for name, t in (("gx", gx), ("gy", gy)):
+        check_image(t, name, dtypes=FLOAT_DTYPES, channels=(1,))
+        if t.shape != magnitude.shape:
+            raise ValueError(f"{name} must have the shape of magnitude {tuple(magnitude.shape)}, got {tuple(t.shape)}")
+    check_same_device(magnitude=magnitude, gx=gx, gy=gy)
+    return _nms(magnitude.detach(), gx.detach(), gy.detach())
+
+
+class _RidgeMagnitude(torch.autograd.Function):
+    """``scale * sqrt(sx^2 + sy^2) * keep`` from the Sobel sums ``sx``, ``sy``.
+
+    ``sq_sum`` is ``sx^2 + sy^2``, computed beforehand (without autograd) for
+    NMS. The gradient is ``scale^2 * keep * (sx, sy) / magnitude`` and 0 where
+    the output is 0: autograd through ``sqrt`` would give NaN (0 * inf) at
+    zero magnitude (flat areas). Kept pixels always have magnitude > 0.
+    """
+
+    @staticmethod
+    def forward(ctx, sx: torch.Tensor, sy: torch.Tensor, sq_sum: torch.Tensor, scale: float,
+                keep: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        # uint8 -> float is a fast cast; bool -> float and float * bool are not (CPU)
+        out = sq_sum.sqrt().mul_(keep.view(torch.uint8).to(sq_sum.dtype)).mul_(scale)
+        ctx.save_for_backward(sx, sy, out)
+        ctx.scale = scale
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
+        sx, sy, out = ctx.saved_tensors
+        w = (grad * (ctx.scale * ctx.scale)) / torch.where(out > 0, out, torch.full_like(out, math.inf))
+        return w * sx, w * sy, None, None, None
+
+
+# --------------------------------------------------------------------------- Canny
+
+
+class EdgeFeatures(NamedTuple):
+    """Outputs of :func:`edge_features`, each of shape :math:`(B, 1, H, W)`.
+
+    Attributes:
+        magnitude: L2 gradient magnitude on the NMS ridge, 0 elsewhere;
+            intensity per pixel; float, differentiable.
+        edges: bool edge mask (after hysteresis, or thresholded at the low
+            threshold when ``hysteresis=False``).
+        gx: smoothed Sobel derivative along x (columns), intensity per pixel;
+            differentiable.
+        gy: smoothed Sobel derivative along y (rows, downwards); differentiable.
+    """
+
+    magnitude: torch.Tensor
+    edges: torch.Tensor
+    gx: torch.Tensor
+    gy: torch.Tensor
+
+
+def _check_params(low_threshold: object, high_threshold: object, sigma: object, relative: object,
+                  hysteresis: object) -> None:
+    check_number(low_threshold, "low_threshold", minimum=0.0)
+    check_number(high_threshold, "high_threshold", minimum=0.0)
+    if relative is not True and relative is not False:
+        raise TypeError(f"relative must be a bool, got {type(relative).__name__}")
+    if hysteresis is not True and hysteresis is not False:
+        raise TypeError(f"hysteresis must be a bool, got {type(hysteresis).__name__}")
+    if relative:
+        for name, value in (("low_threshold", low_threshold), ("high_threshold", high_threshold)):
+            if value > 1:  # type: ignore[operator]
+                raise ValueError(f"{name} must be <= 1 with relative=True (a fraction of the maximum), got {value}")
+    if low_threshold > high_threshold:  # type: ignore[operator]
+        raise ValueError(f"low_threshold must be <= high_threshold, got low_threshold={low_threshold} "
+                         f"> high_threshold={high_threshold}")
+    check_number(sigma, "sigma", minimum=0.0)
+
+
+def edge_features(
+    input: torch.Tensor,
+    low_threshold: float = 0.1,
+    high_threshold: float = 0.2,
+    sigma: float = 1.0,
+    *,
+    relative: bool = False,
+    hysteresis: bool = True,
+) -> EdgeFeatures:
+    r"""Canny edges together with the gradients they come from.
+
+    Steps:
+
+    1. Grey: one channel is used as is; three channels are RGB, converted by
+       :func:`~e2h_torch.colour.rgb_to_grey` (BT.601:
+       ``0.299 R + 0.587 G + 0.114 B``). uint8 is scaled to [0, 1]; float
+       input is used at the scale given (normally [0, 1]).
+    2. Gaussian smoothing of standard deviation ``sigma`` pixels (kernel
+       radius ``ceil(3 sigma)``, replicate border; ``sigma=0``: none).
+    3. 3x3 Sobel derivatives ``gx``, ``gy`` divided by 8 (true derivatives,
+       intensity per pixel), replicate border; magnitude
+       :math:`\sqrt{g_x^2 + g_y^2}` (L2).
+    4. :func:`non_maximum_suppression` along the gradient quantised to
+       0/45/90/135 degrees, ties broken asymmetrically (of a 2-pixel-wide ridge
+       of equal magnitude one pixel survives).
+    5. Candidates: NMS pixels with magnitude **>** ``low_threshold``; strong:
+       magnitude **>** ``high_threshold`` (strict, as OpenCV). ``edges`` are the
+       candidates 8-connected to a strong one (:func:`hysteresis`, exact), or
+       all candidates when ``hysteresis=False``.
+
+    Thresholds are in units of the gradient magnitude: intensity of the [0, 1]
+    image per pixel (a step from 0 to 1 gives about 0.5 after the Sobel
+    smoothing). With ``relative=True`` they are fractions of each image's
+    maximum gradient magnitude (before NMS), per image of the batch. To
+    reproduce ``cv2.Canny(u8, t1, t2, L2gradient=True)`` (unnormalised Sobel
+    on 0..255), use ``low_threshold = t1 / (8 * 255)``,
+    ``high_threshold = t2 / (8 * 255)`` and ``sigma=0`` (OpenCV does not
+    smooth). On uint8 grey input the squared Sobel sums are then exact
+    integers compared as OpenCV compares them, so the edges equal OpenCV's
+    except at diagonal ties, where OpenCV drops both pixels and this keeps one:
+    the edges are a superset of OpenCV's (identical on more than 99.8 % of the
+    pixels in the tests).
+
+    Hysteresis uses :func:`hysteresis` with ``backend="auto"``
+    (``cv2.connectedComponents`` for CPU tensors, the pure-torch backend on
+    other devices); both are exact.
+
+    Args:
+        input: images of shape :math:`(B, 1, H, W)` (grey) or
+            :math:`(B, 3, H, W)` (RGB), uint8 or float16 / bfloat16 / float32 /
+            float64. Must be finite.
+        low_threshold: low threshold, >= 0.
+        high_threshold: high threshold, >= ``low_threshold``.
+        sigma: Gaussian standard deviation in pixels, >= 0.
+        relative: thresholds are fractions (in [0, 1]) of each image's maximum
+            magnitude.
+        hysteresis: link weak edges to strong ones; ``False`` returns all
+            candidates (magnitude > low on the NMS ridge).
+
+    Returns:
+        :class:`EdgeFeatures` ``(magnitude, edges, gx, gy)``, each
+        :math:`(B, 1, H, W)`. Float outputs are float32 for uint8 input and
+        the input's dtype otherwise (16-bit floats are computed in float32).
+        ``magnitude``, ``gx`` and ``gy`` are differentiable with respect to a
+        float ``input`` (``magnitude``'s gradient is 0 off the NMS ridge; the
+        mask itself is piecewise constant). ``edges`` is bool.
+
+    Raises:
+        TypeError: wrong type or dtype (e.g. int32 input), non-bool flags.
+        ValueError: wrong shape, empty H or W, channel count not 1 or 3, NaN or
+            infinite input (checked with one host-device synchronisation),
+            negative thresholds, ``low_threshold > high_threshold``, relative
+            thresholds > 1, negative ``sigma``.
+
+    Example:
+        >>> img = torch.zeros(2, 1, 16, 16)
+        >>> img[:, :, 4:12, 4:12] = 1.0  # a bright square
+        >>> f = edge_features(img, 0.1, 0.2, sigma=1.0)
+        >>> f.magnitude.shape, f.edges.dtype, f.gx.shape
+        (torch.Size([2, 1, 16, 16]), torch.bool, torch.Size([2, 1, 16, 16]))
+        >>> int(f.edges[0].sum())  # the closed 8 x 8 contour of the square
+        28
+    """
+    check_image(input, "input", dtypes=IMAGE_DTYPES, channels=(1, 3))
+    _check_params(low_threshold, high_threshold, sigma, relative, hysteresis)
+    check_finite(input, "input")
+    out_dtype = torch.float32 if input.dtype == torch.uint8 else input.dtype
+    if input.shape[0] == 0:
+        b, _, h, w = input.shape
+        z = input.new_zeros((0, 1, h, w), dtype=out_dtype)
+        return EdgeFeatures(z, z.bool(), z.clone(), z.clone())
+
+    f = _edge_features(input, float(low_threshold), float(high_threshold), float(sigma), relative, hysteresis)
+    return EdgeFeatures(*f)
+
+
+def _edge_features(input: torch.Tensor, low: float, high: float, sigma: float, relative: bool, link: bool,
+                   gradients: bool = True):
+    """Unchecked core of :func:`edge_features` (B >= 1). ``gx``, ``gy`` are None unless ``gradients``."""
+    out_dtype = torch.float32 if input.dtype == torch.uint8 else input.dtype
+    # Grey image and the factor ``scale`` from its Sobel sums to derivatives of the
+    # [0, 1] image. uint8 grey stays in 0..255 (padded as uint8, cast once), so
+    # without smoothing the squared Sobel sums are exact integers (as OpenCV's).
+    if input.dtype == torch.uint8 and input.shape[1] == 1:
+        x, scale = input, 1.0 / (8.0 * 255.0)
+        if x.device.type != "cpu":  # padding uint8 is a CPU shortcut only
+            x = x.to(torch.float32)
+    else:
+        x, scale = rgb_to_grey(input), 0.125
+        if x.dtype in (torch.float16, torch.bfloat16):
+            x = x.float()
+    if sigma > 0:
+        r = _radius(sigma)
+        p = _blur_padded(F.pad(x, (r + 1,) * 4, mode="replicate"), sigma, 3.0, border=1)
+    else:
+        p = F.pad(x, (1, 1, 1, 1), mode="replicate")
+        if not p.is_floating_point():
+            p = p.to(torch.float32)
+    sx, sy = _sobel_sums(p)  # (B, 1, H, W), differentiable
+    b, _, h, w = sx.shape
+    # squared raw magnitude, written inside a zero border for NMS (no extra pad pass)
+    sq_padded = sx.new_empty((b, 1, h + 2, w + 2))
+    for border in (sq_padded[..., 0, :], sq_padded[..., -1, :], sq_padded[..., :, 0], sq_padded[..., :, -1]):
+        border.zero_()
+    sq = sq_padded[..., 1:-1, 1:-1]
+    sx_, sy_ = sx.detach(), sy.detach()
+    torch.mul(sx_, sx_, out=sq)
+    sq.addcmul_(sy_, sy_)
+    keep = _nms_padded(sq_padded, sx_, sy_)
+
+    if relative:
+        peak = sq.amax(dim=(1, 2, 3), keepdim=True)
+        low_sq, high_sq = peak * (low * low), peak * (high * high)
+    else:
+        low_sq, high_sq = (low / scale) ** 2, (high / scale) ** 2
+    candidates = keep & (sq > low_sq)
+    edges = _hysteresis_run(candidates, candidates & (sq > high_sq)) if link else candidates
+
+    magnitude = _RidgeMagnitude.apply(sx, sy, sq, scale, keep)
+    gx = gy = None
+    if gradients:
+        gx, gy = sx * scale, sy * scale
+        if gx.dtype != out_dtype:
+            gx, gy = gx.to(out_dtype), gy.to(out_dtype)
+    if magnitude.dtype != out_dtype:
+        magnitude = magnitude.to(out_dtype)
+    return magnitude, edges, gx, gy
+
+
+def canny(
+    input: torch.Tensor,
+    low_threshold: float = 0.1,
+    high_threshold: float = 0.2,
+    sigma: float = 1.0,
+    *,
+    relative: bool = False,
+    hysteresis: bool = True,
+) -> Tuple[torch.Tensor, torch.Tensor]:
+    r"""Canny edge detector with exact hysteresis.
+
+    A thin wrapper of :func:`edge_features` (see there for the steps, the
+    units of the thresholds and the conversion from OpenCV's thresholds:
+    ``t = t_cv / (8 * 255)`` with ``sigma=0``).
+
+    Args:
+        input: :math:`(B, 1, H, W)` grey or :math:`(B, 3, H, W)` RGB, uint8 or
+            float in [0, 1]; RGB is converted with BT.601 weights
+            (0.299, 0.587, 0.114). Must be finite.
+        low_threshold: candidates need magnitude > this (intensity per pixel).
+        high_threshold: strong pixels need magnitude > this.
+        sigma: Gaussian smoothing in pixels (0: none).
+        relative: thresholds are fractions of each image's maximum magnitude.
+        hysteresis: if ``False``, ``edges`` are all NMS pixels with magnitude
+            > ``low_threshold``.
+
+    Returns:
+        ``(magnitude, edges)``, each :math:`(B, 1, H, W)`: the L2 gradient
+        magnitude times the NMS mask (float32 for uint8 input, else the input
+        dtype; differentiable) and the bool edge mask.
+
+    Raises:
+        TypeError, ValueError: as :func:`edge_features` (bad dtype, shape,
+            thresholds, ``sigma``, or NaN / infinite input).
+
+    Example:
+        >>> img = torch.zeros(1, 1, 6, 8)
+        >>> img[..., 4:] = 1.0
+        >>> magnitude, edges = canny(img, 0.1, 0.2, sigma=0.0)
+        >>> edges[0, 0].int()
+        tensor([[0, 0, 0, 1, 0, 0, 0, 0],
+                [0, 0, 0, 1, 0, 0, 0, 0],
+                [0, 0, 0, 1, 0, 0, 0, 0],
+                [0, 0, 0, 1, 0, 0, 0, 0],
+                [0, 0, 0, 1, 0, 0, 0, 0],
+                [0, 0, 0, 1, 0, 0, 0, 0]], dtype=torch.int32)
+        >>> magnitude[0, 0, 0, 3].item()
+        0.5
+    """
+    check_image(input, "input", dtypes=IMAGE_DTYPES, channels=(1, 3))
+    _check_params(low_threshold, high_threshold, sigma, relative, hysteresis)
+    check_finite(input, "input")
+    if input.shape[0] == 0:
+        f = edge_features(input, low_threshold, high_threshold, sigma, relative=relative, hysteresis=hysteresis)
+        return f.magnitude, f.edges
+    # same computation as edge_features, without scaling gx, gy that canny does not return
+    magnitude, edges, _, _ = _edge_features(input, float(low_threshold), float(high_threshold), float(sigma),
+                                            relative, hysteresis, gradients=False)
+    return magnitude, edges
+
+
+class Canny(nn.Module):
+    r"""Module form of :func:`canny`.
+
+    Args:
+        low_threshold, high_threshold, sigma, relative, hysteresis: as in
+            :func:`canny` (validated here).
+
+    Shape:
+        - Input: :math:`(B, 1, H, W)` or :math:`(B, 3, H, W)`, uint8 or float.
+        - Output: ``(magnitude, edges)``, each :math:`(B, 1, H, W)`.
+    """
+
+    def __init__(self, low_threshold: float = 0.1, high_threshold: float = 0.2, sigma: float = 1.0,
+                 relative: bool = False, hysteresis: bool = True) -> None:
+        super().__init__()
+        _check_params(low_threshold, high_threshold, sigma, relative, hysteresis)
+        self.low_threshold = low_threshold
+        self.high_threshold = high_threshold
+        self.sigma = sigma
+        self.relative = relative
+        self.hysteresis = hysteresis
+
+    def forward(self, input: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        return canny(input, self.low_threshold, self.high_threshold, self.sigma,
+                     relative=self.relative, hysteresis=self.hysteresis)
+
+    def extra_repr(self) -> str:
+        return (f"low_threshold={self.low_threshold}, high_threshold={self.high_threshold}, sigma={self.sigma}, "
+                f"relative={self.relative}, hysteresis={self.hysteresis}")
