@@ -92,3 +92,31 @@ def test_track_bad_config_and_device(run_video, tmp_path, capsys):
 def test_console_script_runs():
     res = subprocess.run([sys.executable, "-m", "e2h_torch.cli", "--help"], capture_output=True, text=True)
     assert res.returncode == 0 and "track" in res.stdout and "demo" in res.stdout
+
+
+def test_track_greyscale_and_size_change(tmp_path, capsys):
+    import av
+
+    grey = tmp_path / "grey.mkv"
+    c = av.open(str(grey), mode="w")
+    s = c.add_stream("ffv1", rate=10)
+    s.width, s.height, s.pix_fmt = 64, 48, "gray"
+    for i in range(3):
+        for pkt in s.encode(av.VideoFrame.from_ndarray(np.full((48, 64), 90, np.uint8), format="gray")):
+            c.mux(pkt)
+    for pkt in s.encode():
+        c.mux(pkt)
+    c.close()
+    assert main(["track", str(grey), "--out", str(tmp_path / "g"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "greyscale" in err[0]
+    assert not (tmp_path / "g" / "tracks.csv").exists()
+
+    from test_io_video import size_change_video
+
+    video = size_change_video(tmp_path)
+    assert main(["track", str(video), "--out", str(tmp_path / "s"), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "frame size changed" in err[0]
+    kept = read_csv(tmp_path / "s" / "tracks.csv")
+    assert len(kept["frame"]) == 5  # the frames before the change are kept, complete

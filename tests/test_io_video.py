@@ -197,3 +197,33 @@ def test_truncated_mp4_with_announced_count_is_reported(tmp_path):
     assert 5 < n < 40
     r = VideoReader(cut, chunk_size=8, on_error="stop")
     assert sum(c.frames.shape[0] for c in r) == n and "truncated" in r.error
+
+
+def _ts(path, h, w, n):
+    c = av.open(str(path), "w", format="mpegts")
+    s = c.add_stream("libx264", rate=10)
+    s.width, s.height, s.pix_fmt = w, h, "yuv420p"
+    for _ in range(n):
+        for pkt in s.encode(av.VideoFrame.from_ndarray(np.full((h, w, 3), 100, np.uint8), format="rgb24")):
+            c.mux(pkt)
+    for pkt in s.encode():
+        c.mux(pkt)
+    c.close()
+
+
+def size_change_video(tmp_path):
+    """Two MPEG-TS streams of different frame sizes, concatenated (TS allows it)."""
+    _ts(tmp_path / "a.ts", 48, 64, 5)
+    _ts(tmp_path / "b.ts", 64, 80, 5)
+    p = tmp_path / "ab.ts"
+    p.write_bytes((tmp_path / "a.ts").read_bytes() + (tmp_path / "b.ts").read_bytes())
+    return p
+
+
+def test_frame_size_change_mid_stream(tmp_path):
+    p = size_change_video(tmp_path)
+    got = []
+    with pytest.raises(VideoError, match="frame size changed mid-stream"):
+        for c in VideoReader(p, chunk_size=3, backend="pyav"):
+            got.append(c)
+    assert sum(c.frames.shape[0] for c in got) == 5  # every frame before the change
