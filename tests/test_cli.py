@@ -120,3 +120,16 @@ def test_track_greyscale_and_size_change(tmp_path, capsys):
     assert len(err) == 1 and "frame size changed" in err[0]
     kept = read_csv(tmp_path / "s" / "tracks.csv")
     assert len(kept["frame"]) == 5  # the frames before the change are kept, complete
+
+
+def test_calibration_from_target_distance(run_video, tmp_path):
+    from e2h_torch.config import load_config
+    from e2h_torch.tracking import track_video
+
+    video, truth, _ = run_video
+    cfg = load_config(overrides={"fiducial": {"radius_range": [8.0, 20.0]},
+                                 "calibration": {"um_per_px": 1.0, "target_distance_mm": 40.0}})
+    track = track_video(video, config=cfg)
+    # The synthetic target's disks are 40 mm apart at 562.5 um/px.
+    assert track.calibration.um_per_px == pytest.approx(562.5, rel=2e-3)
+    assert track.columns()["x_red_mm"][0].item() == pytest.approx(float(truth["x_red"][0]) * 0.5625, rel=3e-3)
