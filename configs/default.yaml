@@ -25,7 +25,7 @@ fiducial:
   radius_range: [15.0, 35.0]   # disk radius in px at full resolution
   coarse_to_fine: true         # detect downsampled, refine in full-resolution crops
   downsample: 2
-  min_score: 0.35              # about the visible fraction of the perimeter
+  min_score: 0.45              # about the visible fraction of the perimeter (~40% of the disk visible)
   refine_on: luma              # luma or colour: the image the sub-pixel fit uses
   fine_radius_margin: 3.0      # px around the coarse radius
   sigma: 1.0                   # edge smoothing, px

@@ -14,16 +14,25 @@ from .calibration import Calibration
 from .colour import chromaticity, colour_evidence, rgb_to_grey
 from .edges import Canny, EdgeFeatures, canny, edge_features, hysteresis, non_maximum_suppression, sobel_gradients
 from .filters import HybridMedianBlur, hybrid_median_blur
+from .fiducial import ColourSegmenter, FiducialDetector, FiducialResult
+from .hough import CircleHough, HoughResult, hough_circles, hough_circles_from_gradients
 
 __all__ = [
     "Calibration",
     "Canny",
+    "CircleHough",
+    "ColourSegmenter",
     "EdgeFeatures",
+    "FiducialDetector",
+    "FiducialResult",
+    "HoughResult",
     "HybridMedianBlur",
     "canny",
     "chromaticity",
     "colour_evidence",
     "edge_features",
+    "hough_circles",
+    "hough_circles_from_gradients",
     "hybrid_median_blur",
     "hysteresis",
     "non_maximum_suppression",

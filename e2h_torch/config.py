@@ -39,7 +39,7 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
         "coarse_to_fine": True,
         "downsample": 2,
         # Minimum score (about the visible fraction of the perimeter) of a found disk.
-        "min_score": 0.35,
+        "min_score": 0.45,
         "refine_on": "luma",
         "fine_radius_margin": 3.0,
         "sigma": 1.0,

@@ -165,7 +165,7 @@ class FiducialDetector(nn.Module):
         kernel_size: int = 5,
         coarse_to_fine: bool = True,
         downsample: int = 2,
-        min_score: float = 0.35,
+        min_score: float = 0.45,
         refine_on: str = "luma",
         fine_radius_margin: float = 3.0,
         sigma: float = 1.0,

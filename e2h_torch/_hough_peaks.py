@@ -1,0 +1,127 @@
+"""Circle Hough: accumulator peaks and minimum-distance suppression (private)."""
+from __future__ import annotations
+
+from typing import Tuple
+
+import torch
+import torch.nn.functional as F
+
+
+#: The 3x3 box sum of the accumulator around the centre of a full, sharp
+#: circle of unit strength (see ``vote_centres``) is about this value; the
+#: peak score is the box sum divided by it, so an ideal circle scores ~1.
+BOX3_FULL_CIRCLE = 3.0
+
+
+def accumulator_peaks(
+    acc: torch.Tensor, n_candidates: int, threshold: float, *, scale: float = 1.0
+) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Top local maxima of the box-smoothed accumulator, per image.
+
+    A pixel is a peak if its 3x3 box sum is >= ``threshold`` (in units of
+    ``BOX3_FULL_CIRCLE``) and >= every box sum of its 5x5 neighbourhood
+    (replicate border). The test runs sparsely, on the pixels above the
+    threshold only, and the top ``n_candidates`` per image are kept.
+
+    Args:
+        acc: (B, H, W) accumulator (detached internally for the choice).
+        n_candidates: how many maxima to keep per image (fixed, padded).
+        threshold: minimum peak score (box sum / ``BOX3_FULL_CIRCLE``), > 0.
+        scale: factor applied to the accumulator first.
+
+    Returns:
+        ``(xi, yi, score, alive)``, each (B, C): integer peak position,
+        peak score and whether the slot holds a real peak.
+    """
+    b, h, w = acc.shape
+    dev = acc.device
+    c = max(1, min(n_candidates, h * w))
+    a3 = F.avg_pool2d(acc.detach()[:, None], 3, stride=1, padding=1, count_include_pad=True)
+    a3 = a3.mul_(9.0 * scale / BOX3_FULL_CIRCLE).reshape(-1)  # 3x3 box sum, zero padding
+    thr = max(float(threshold), 1e-12)
+    f = torch.nonzero(a3 >= thr).squeeze(1)
+    xi = torch.zeros(b, c, dtype=torch.long, device=dev)
+    yi = torch.zeros(b, c, dtype=torch.long, device=dev)
+    score = torch.zeros(b, c, dtype=acc.dtype, device=dev)
+    alive = torch.zeros(b, c, dtype=torch.bool, device=dev)
+    if f.numel() == 0:
+        return xi, yi, score, alive
+    v = a3[f]
+    hw = h * w
+    bb = torch.div(f, hw, rounding_mode="floor")
+    rem = f - bb * hw
+    y = torch.div(rem, w, rounding_mode="floor")
+    x = rem - y * w
+    d = torch.arange(-2, 3, device=dev)
+    ny = (y[:, None] + d[None, :]).clamp(0, h - 1)  # (M, 5)
+    nx = (x[:, None] + d[None, :]).clamp(0, w - 1)
+    nb = (bb * hw)[:, None, None] + ny[:, :, None] * w + nx[:, None, :]
+    is_max = v >= a3[nb.reshape(len(f), -1)].amax(1)
+    f, v, bb, x, y = f[is_max], v[is_max], bb[is_max], x[is_max], y[is_max]
+    # per image, by decreasing score: stable sort by score, then by image
+    o = torch.argsort(-v, stable=True)
+    o = o[torch.argsort(bb[o], stable=True)]
+    bs = bb[o]
+    counts = torch.bincount(bs, minlength=b)
+    starts = torch.cumsum(counts, 0) - counts
+    rank = torch.arange(len(o), device=dev) - starts[bs]
+    k = rank < c
+    o, bs, rank = o[k], bs[k], rank[k]
+    xi[bs, rank] = x[o]
+    yi[bs, rank] = y[o]
+    score[bs, rank] = v[o]
+    alive[bs, rank] = True
+    return xi, yi, score, alive
+
+
+def centroid3(acc: torch.Tensor, xi: torch.Tensor, yi: torch.Tensor) -> torch.Tensor:
+    """Weighted centroid of the 3x3 accumulator window at each peak.
+
+    Returns (B, C, 2) sub-pixel (x, y); differentiable w.r.t. ``acc``.
+    """
+    b, h, w = acc.shape
+    c = xi.shape[1]
+    d = torch.arange(-1, 2, device=acc.device)
+    dy, dx = torch.meshgrid(d, d, indexing="ij")
+    dx = dx.reshape(-1)
+    dy = dy.reshape(-1)
+    xx = xi[..., None] + dx  # (B, C, 9)
+    yy = yi[..., None] + dy
+    inside = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < h)
+    idx = yy.clamp(0, h - 1) * w + xx.clamp(0, w - 1)
+    v = torch.gather(acc.reshape(b, -1), 1, idx.reshape(b, -1)).reshape(b, c, 9).clamp_min(0.0) * inside
+    s = v.sum(-1)
+    ok = s > 0
+    s_safe = torch.where(ok, s, torch.ones_like(s))
+    ox = torch.where(ok, (v * dx.to(v.dtype)).sum(-1) / s_safe, torch.zeros_like(s))
+    oy = torch.where(ok, (v * dy.to(v.dtype)).sum(-1) / s_safe, torch.zeros_like(s))
+    return torch.stack([xi.to(v.dtype) + ox, yi.to(v.dtype) + oy], dim=-1)
+
+
+def greedy_min_distance(xy: torch.Tensor, score: torch.Tensor, alive: torch.Tensor,
+                        min_distance: float) -> torch.Tensor:
+    """Keep candidates greedily by decreasing score, dropping any closer than
+    ``min_distance`` to a kept one. Batched over B; loops over the (small)
+    candidate axis C.
+
+    Returns a (B, C) bool mask of kept candidates.
+    """
+    b, c = score.shape
+    if c == 0 or min_distance <= 0:
+        return alive.clone()
+    s = torch.where(alive, score.detach(), torch.full_like(score, -float("inf")))
+    order = torch.argsort(s, dim=1, descending=True)
+    p = torch.gather(xy.detach(), 1, order[..., None].expand(-1, -1, 2))
+    al = torch.gather(alive, 1, order)
+    d2 = ((p[:, :, None, :] - p[:, None, :, :]) ** 2).sum(-1)
+    close = d2 < float(min_distance) ** 2
+    later = torch.ones(c, c, dtype=torch.bool, device=xy.device).triu(1)
+    close = close & later
+    keep = torch.zeros_like(al)
+    for i in range(c):
+        ki = al[:, i]
+        keep[:, i] = ki
+        al = al & ~(ki[:, None] & close[:, i, :])
+    out = torch.zeros_like(keep)
+    out.scatter_(1, order, keep)
+    return out
