@@ -102,7 +102,7 @@ from ._hough_peaks import accumulator_peaks, centroid3, greedy_min_distance
 from ._hough_radius import circle_support, fit_circle, gather_windows, radial_histogram_radius
 from ._hough_vote import EdgePoints, edge_points, get_edge_features, radius_samples, unit_edge_strength, vote_centres
 
-__all__ = ["HoughResult", "hough_circles", "hough_circles_from_gradients", "CircleHough"]
+__all__ = ["HoughResult", "hough_circles", "hough_circles_from_gradients", "CircleHough", "radius_bands", "unit_edge_strength"]
 
 POLARITIES = ("both", "bright", "dark")
 REFINES = ("fit", "centroid")
