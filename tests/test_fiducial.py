@@ -32,10 +32,11 @@ def centre_errors(res, truth):
 def test_sub_pixel_centres_radii_and_theta(clean_run, coarse_to_fine, refine_on):
     frames, truth = clean_run
     det = FiducialDetector(RADII, coarse_to_fine=coarse_to_fine, refine_on=refine_on)
-    res = det(frames)
+    with torch.no_grad():
+        res = det(frames)
     assert res.found.all()
     e = centre_errors(res, truth)
-    rmse = float(e.detach().pow(2).mean().sqrt())
+    rmse = float(e.pow(2).mean().sqrt())
     print(f"coarse_to_fine={coarse_to_fine} refine_on={refine_on}: centre RMSE {rmse:.4f} px")
     assert rmse < 0.1  # a pixel-quantised detector is off by ~0.3 px RMS
     assert float((res.radius - truth["r_red"][:, None]).abs().max()) < 0.25
