@@ -41,3 +41,19 @@ calibration:
 video:
   backend: auto                # auto, pyav or opencv
   batch_size: 32               # frames per batch through the detector
+
+pose:
+  mode: segments               # first-frame, segments or per-frame
+  angle: true                  # apply the angular part of the correction
+  position: true               # apply the position part of the correction
+  offset: null                 # current frame = reference frame + offset; null: estimated
+  max_lag: null                # largest |offset| tried (null: half the shorter run)
+  min_overlap: 0.5             # overlap an estimated offset must leave (fraction of the shorter run)
+  width: 1280                  # image size for the rotation centre when no video tells it
+  height: 720
+  changes:
+    window: 10                 # frames per median window; online latency <= window - 1 frames
+    n_sigma: 5.0               # threshold in standard errors of the median difference
+    min_step_px: 0.5           # smallest change reported
+    min_step_deg: 0.05
+    min_segment: 3             # fewest frames on either side of a change

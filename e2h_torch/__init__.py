@@ -11,13 +11,33 @@ runs on any torch device.
 from __future__ import annotations
 
 from .calibration import Calibration
+from .changes import CameraChange, OnlineChangeDetector, detect_changes
 from .colour import chromaticity, colour_evidence, rgb_to_grey
 from .edges import Canny, EdgeFeatures, canny, edge_features, hysteresis, non_maximum_suppression, sobel_gradients
 from .filters import HybridMedianBlur, hybrid_median_blur
 from .fiducial import ColourSegmenter, FiducialDetector, FiducialResult
 from .hough import CircleHough, HoughResult, hough_circles, hough_circles_from_gradients
+from .pose import (PoseResult, ReferencePose, apply_rigid, correct_points, estimate_offset, pose_errors,
+                   rigid_from_pairs, warp_frames)
+from .report import CorrectionReport, run_correction
+from .tracking import Track, track_video
 
 __all__ = [
+    "CameraChange",
+    "CorrectionReport",
+    "OnlineChangeDetector",
+    "PoseResult",
+    "ReferencePose",
+    "Track",
+    "apply_rigid",
+    "correct_points",
+    "detect_changes",
+    "estimate_offset",
+    "pose_errors",
+    "rigid_from_pairs",
+    "run_correction",
+    "track_video",
+    "warp_frames",
     "Calibration",
     "Canny",
     "CircleHough",

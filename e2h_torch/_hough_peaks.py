@@ -4,7 +4,6 @@ from __future__ import annotations
 from typing import Tuple
 
 import torch
-import torch.nn.functional as F
 
 
 #: The 3x3 box sum of the accumulator around the centre of a full, sharp
@@ -36,8 +35,7 @@ def accumulator_peaks(
     b, h, w = acc.shape
     dev = acc.device
     c = max(1, min(n_candidates, h * w))
-    a3 = F.avg_pool2d(acc.detach()[:, None], 3, stride=1, padding=1, count_include_pad=True)
-    a3 = a3.mul_(9.0 * scale / BOX3_FULL_CIRCLE).reshape(-1)  # 3x3 box sum, zero padding
+    a3 = box3(acc.detach()).mul_(scale / BOX3_FULL_CIRCLE).reshape(-1)
     thr = max(float(threshold), 1e-12)
     f = torch.nonzero(a3 >= thr).squeeze(1)
     xi = torch.zeros(b, c, dtype=torch.long, device=dev)
@@ -72,6 +70,18 @@ def accumulator_peaks(
     score[bs, rank] = v[o]
     alive[bs, rank] = True
     return xi, yi, score, alive
+
+
+def box3(acc: torch.Tensor) -> torch.Tensor:
+    """3x3 box sum of (B, H, W) with zero padding (separable: four adds)."""
+    b, h, w = acc.shape
+    p = torch.zeros(b, h + 2, w + 2, dtype=acc.dtype, device=acc.device)
+    p[:, 1:-1, 1:-1] = acc
+    r = p[:, :, :-2] + p[:, :, 1:-1]
+    r += p[:, :, 2:]
+    out = r[:, :-2] + r[:, 1:-1]
+    out += r[:, 2:]
+    return out
 
 
 def centroid3(acc: torch.Tensor, xi: torch.Tensor, yi: torch.Tensor) -> torch.Tensor:

@@ -1,15 +1,18 @@
 """Circle Hough, stage 2: radial histogram radius and least-squares refinement (private).
 
-For each candidate centre, the edge pixels of a square window around it are
-gathered from dense per-pixel maps (weight, sub-pixel offset, gradient), so
-the cost is O(B * C * window) and independent of the image size.
+For each candidate centre, the edge points of an annulus around it are
+found through a dense map of point ids and gathered from the sparse edge
+points, so the cost is O(B * C * window) and independent of the image size.
 """
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Tuple
+from typing import TYPE_CHECKING, NamedTuple, Tuple
 
 import torch
+
+if TYPE_CHECKING:
+    from ._hough_vote import EdgePoints
 
 #: Cosine of the largest angle between an edge pixel's gradient and the
 #: radial direction for the pixel to count as evidence for a circle.
@@ -29,20 +32,19 @@ class Window(NamedTuple):
 
 
 def gather_windows(
-    wmap: torch.Tensor,
-    omap: torch.Tensor,
-    gx: torch.Tensor,
-    gy: torch.Tensor,
+    pid: torch.Tensor,
+    pts: "EdgePoints",
     centre: torch.Tensor,
     r_in: float,
     r_out: float,
 ) -> Window:
-    """Gather the edge pixels of the annulus ``r_in <= d <= r_out`` around
+    """Gather the edge points of the annulus ``r_in <= d <= r_out`` around
     each (rounded) centre, compacted to the edge pixels only.
 
     Args:
-        wmap, omap, gx, gy: (B, H, W) weight (0 off edges), sub-pixel offset
-            (along x where ``|gx| >= |gy|``, else along y) and gradients.
+        pid: (B, H, W) int32 map, 1 + the index of the pixel's edge point in
+            ``pts``, 0 off edges.
+        pts: the edge points (sub-pixel positions, unit gradients, weights).
         centre: (B, C, 2) float (x, y).
         r_in, r_out: annulus radii around the rounded centre (pixels).
 
@@ -50,9 +52,9 @@ def gather_windows(
         :class:`Window` of (B, C, N) tensors, N the largest edge-pixel count of
         any candidate; padding slots have ``w = 0``.
     """
-    b, h, w = wmap.shape
+    b, h, w = pid.shape
     c = centre.shape[1]
-    dev = wmap.device
+    dev = pid.device
     half = int(math.ceil(r_out))
     d = torch.arange(-half, half + 1, device=dev)
     oy, ox = torch.meshgrid(d, d, indexing="ij")
@@ -65,40 +67,25 @@ def gather_windows(
     yy = ci[..., 1, None] + oy
     inside = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < h)
     pix = yy.clamp(0, h - 1) * w + xx.clamp(0, w - 1)
-    m = ring.sum()
-    wv = torch.gather(wmap.detach().reshape(b, -1), 1, pix.reshape(b, -1)).reshape(b, c, -1)
-    sel = inside & (wv > 0)
+    m = int(ring.sum())
+    ids = torch.gather(pid.reshape(b, -1), 1, pix.reshape(b, -1)).reshape(b, c, m)
+    sel = inside & (ids > 0)
     cnt = sel.sum(-1)
     n = max(1, int(cnt.max())) if cnt.numel() else 1
     pos = torch.cumsum(sel, -1) - 1
     f = torch.nonzero(sel.reshape(-1)).squeeze(1)
     row = torch.div(f, m, rounding_mode="floor")
-    slot = pos.reshape(-1)[f]
-    dest = row * n + slot
-    flat_pix = (pix + (torch.arange(b, device=dev) * (h * w)).view(b, 1, 1)).reshape(-1)[f]
+    dest = row * n + pos.reshape(-1)[f]
     gidx = torch.zeros(b * c * n, dtype=torch.long, device=dev)
-    gidx[dest] = flat_pix
+    gidx[dest] = ids.reshape(-1)[f].long() - 1
     ok = torch.zeros(b * c * n, dtype=torch.bool, device=dev)
     ok[dest] = True
     gidx = gidx.view(b, c, n)
     ok = ok.view(b, c, n)
-    ww = wmap.reshape(-1)[gidx] * ok
-    ov = omap.reshape(-1)[gidx]
-    ax = gx.reshape(-1)[gidx]
-    ay = gy.reshape(-1)[gidx]
-    tiny = torch.finfo(ax.dtype).tiny ** 0.5
-    norm = torch.sqrt(ax * ax + ay * ay + tiny)
-    nx = ax / norm
-    ny = ay / norm
-    horiz = ax.abs() >= ay.abs()
-    pl = gidx - (gidx // (h * w)) * (h * w)
-    yf = torch.div(pl, w, rounding_mode="floor")
-    xf = (pl - yf * w).to(ax.dtype)
-    yf = yf.to(ax.dtype)
-    zero = torch.zeros_like(ov)
-    px = xf + torch.where(horiz, ov, zero)
-    py = yf + torch.where(horiz, zero, ov)
-    return Window(px, py, nx, ny, ww)
+    if pts.x.numel() == 0:
+        z = torch.zeros(b, c, n, dtype=pts.x.dtype, device=dev)
+        return Window(z, z, z, z, z)
+    return Window(pts.x[gidx], pts.y[gidx], pts.nx[gidx], pts.ny[gidx], pts.weight[gidx] * ok)
 
 
 def _consistent(win: Window, cx: torch.Tensor, cy: torch.Tensor, sign: float) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

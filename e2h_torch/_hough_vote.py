@@ -17,6 +17,10 @@ import torch.nn.functional as F
 #: temporary memory of the voting loop (about 100 bytes per sample) and keeps
 #: it in cache.
 VOTE_CHUNK = 1 << 16
+#: Downsampling factor of the vote accumulator for bands with
+#: ``r_lo >= ACC_FACTOR_MIN_RADIUS`` (see :func:`accumulator_factor`).
+ACC_FACTOR = 2
+ACC_FACTOR_MIN_RADIUS = 8.0
 
 
 class EdgePoints(NamedTuple):
@@ -115,6 +119,22 @@ def radius_samples(r_lo: float, r_hi: float, step: float) -> List[float]:
     return [r_lo + (r_hi - r_lo) * i / n for i in range(n + 1)]
 
 
+def accumulator_factor(r_lo: float) -> int:
+    """Downsampling factor of the vote accumulator of a radius band.
+
+    ``ACC_FACTOR`` (2) for bands with ``r_lo >= ACC_FACTOR_MIN_RADIUS``, else
+    1 (full resolution: a small circle's votes concentrate in a few pixels).
+    Accumulator pixel ``(i, j)`` is centred on image position
+    ``(f * j + (f - 1) / 2, f * i + (f - 1) / 2)`` (x, y).
+    """
+    return ACC_FACTOR if r_lo >= ACC_FACTOR_MIN_RADIUS else 1
+
+
+def acc_to_image(u: torch.Tensor, factor: int) -> torch.Tensor:
+    """Accumulator coordinates -> image coordinates (pixel centres at integers)."""
+    return u * factor + 0.5 * (factor - 1) if factor != 1 else u
+
+
 def vote_centres(
     pts: EdgePoints,
     batch_size: int,
@@ -123,77 +143,164 @@ def vote_centres(
     radii: List[float],
     signs: Tuple[float, ...],
     *,
+    factor: int = 1,
     chunk: int = VOTE_CHUNK,
 ) -> torch.Tensor:
-    """Accumulate bilinear centre votes; returns a (B, H, W) accumulator.
+    """Accumulate bilinear centre votes; returns a (B, ceil(H / f), ceil(W / f))
+    accumulator, ``f = factor`` (see :func:`accumulator_factor`).
 
     Each edge point votes at ``p + s * r * n`` for every radius ``r`` and
     polarity sign ``s``, with weight ``weight * dr / (2 pi r)`` (``dr`` the
-    radius spacing), split bilinearly over the four pixels around the vote.
-    Corners outside the image are dropped. With this normalisation a full,
-    sharp circle of unit strength puts a mass of about 1 per pixel of radius
-    band into the pixels around its centre (about 3 in a 3x3 box).
-    Differentiable with respect to the weights and the vote positions.
+    radius spacing). The vote position, in accumulator coordinates
+    ``(p + s r n - (f - 1) / 2) / f``, is split bilinearly over the four
+    accumulator pixels around it; pixels outside the accumulator are dropped.
+    With this normalisation a full, sharp circle of unit strength puts a mass
+    of about 1 per pixel of radius band into the pixels around its centre
+    (about ``min(3 f, band width + f)`` in a 3x3 box). Differentiable with
+    respect to the weights and the vote positions.
+
+    Without autograd, the four bilinear taps are accumulated as the four
+    moments ``(w, w fx, w fy, w fx fy)`` of each vote at its base pixel
+    (two complex64 scatters) and recombined into the four taps once per image:
+    the same sums in another order.
     """
     dtype = pts.x.dtype
     device = pts.x.device
-    hp, wp = height + 3, width + 3  # pad 1 before, 2 after: clamped votes land in the pad
+    f = int(factor)
+    ha = -(-height // f)
+    wa = -(-width // f)
     n = pts.x.numel()
     if n == 0 or batch_size == 0:
-        return torch.zeros(batch_size, height, width, dtype=dtype, device=device)
-    acc = torch.zeros(batch_size * hp * wp, dtype=dtype, device=device)
+        return torch.zeros(batch_size, ha, wa, dtype=dtype, device=device)
+    dr = (radii[-1] - radii[0]) / (len(radii) - 1) if len(radii) > 1 else 1.0
+    sr = torch.tensor([s * r / f for s in signs for r in radii], dtype=dtype, device=device)[:, None]
+    wr = torch.tensor([dr / (2.0 * math.pi * r) for _ in signs for r in radii], dtype=dtype, device=device)[:, None]
+    reach = max(abs(float(v)) for v in sr[:, 0].tolist())
+    # padding: votes outside the accumulator land in it and are cropped. It
+    # covers every vote (no clamping) unless that would more than double the area.
+    pad = int(math.ceil(reach)) + 2
+    clamp = (ha + 2 * pad) * (wa + 2 * pad) > 2 * ha * wa + 4096
+    if clamp:
+        pad = 2
+    hp, wp = ha + 2 * pad, wa + 2 * pad
+    off = 0.5 * (f - 1)
+    ux = (pts.x - off) / f + pad if f != 1 else pts.x + pad
+    uy = (pts.y - off) / f + pad if f != 1 else pts.y + pad
     grad = torch.is_grad_enabled() and (pts.x.requires_grad or pts.y.requires_grad or pts.nx.requires_grad
                                         or pts.ny.requires_grad or pts.weight.requires_grad)
-    dr = (radii[-1] - radii[0]) / (len(radii) - 1) if len(radii) > 1 else 1.0
-    sr = torch.tensor([s * r for s in signs for r in radii], dtype=dtype, device=device)[:, None]
-    wr = torch.tensor([dr / (2.0 * math.pi * r) for _ in signs for r in radii], dtype=dtype, device=device)[:, None]
-    xp = pts.x + 1.0  # padded coordinates
-    yp = pts.y + 1.0
-    base = pts.batch * (hp * wp)
-    # Chunks of consecutive edge points (row-major order) with all their radius
-    # samples: the votes of a chunk land in a band of rows of one image, which
-    # stays in cache (5-7x faster than looping over radii).
-    per = max(1, chunk // sr.shape[0])
-    float_index = hp * wp < 2 ** (24 if dtype == torch.float32 else 53) and dtype in (torch.float32, torch.float64)
+    ns = sr.shape[0]
+    per = max(1, chunk // ns)
+    if grad:
+        return _vote_autograd(pts, ux, uy, sr, wr, batch_size, hp, wp, pad, ha, wa, clamp, per)
+    return _vote_moments(pts, ux, uy, sr, wr, batch_size, hp, wp, pad, ha, wa, clamp, per)
+
+
+def _image_ranges(batch: torch.Tensor, batch_size: int) -> List[Tuple[int, int]]:
+    """[start, stop) of each image's points (points are sorted by image)."""
+    counts = torch.bincount(batch, minlength=batch_size)
+    ends = torch.cumsum(counts, 0).tolist()
+    starts = [0] + ends[:-1]
+    return list(zip(starts, ends))
+
+
+def _vote_moments(pts: EdgePoints, ux: torch.Tensor, uy: torch.Tensor, sr: torch.Tensor, wr: torch.Tensor,
+                  batch_size: int, hp: int, wp: int, pad: int, ha: int, wa: int, clamp: bool,
+                  per: int) -> torch.Tensor:
+    """No-autograd voting: per image, chunks of points with all their samples,
+    in preallocated buffers; moments (w + i w fx, w fy + i w fx fy) scattered
+    at the base pixel of each vote, then recombined into bilinear taps."""
+    dtype, device = ux.dtype, ux.device
+    ns = sr.shape[0]
+    m = ns * min(per, ux.numel())
+    exact = hp * wp < 2 ** (24 if dtype == torch.float32 else 53) and dtype in (torch.float32, torch.float64)
+    cdtype = torch.complex64 if dtype == torch.float32 else torch.complex128
+    bx = torch.empty(m, dtype=dtype, device=device)
+    by = torch.empty(m, dtype=dtype, device=device)
+    x0 = torch.empty(m, dtype=dtype, device=device)
+    y0 = torch.empty(m, dtype=dtype, device=device)
+    wv = torch.empty(m, dtype=dtype, device=device)
+    idx = torch.empty(m, dtype=torch.long, device=device)
+    mom = torch.empty(2, m, 2, dtype=dtype, device=device)  # [[w, w fx], [w fy, w fx fy]] per sample
+    mom[0, :, 0] = 1.0
+    acc_a = torch.empty(hp * wp, dtype=cdtype, device=device)  # w + i w fx
+    acc_b = torch.empty(hp * wp, dtype=cdtype, device=device)  # w fy + i w fx fy
     fwp = torch.tensor(float(wp), dtype=dtype, device=device)
+    out = torch.zeros(batch_size, ha, wa, dtype=dtype, device=device)
+    for b, (s0, s1) in enumerate(_image_ranges(pts.batch, batch_size)):
+        if s1 <= s0:
+            continue
+        acc_a.zero_()
+        acc_b.zero_()
+        for p0 in range(s0, s1, per):
+            p1 = min(p0 + per, s1)
+            k = ns * (p1 - p0)
+            cx = torch.addcmul(ux[p0:p1], sr, pts.nx[p0:p1], out=bx[:k].view(ns, -1))
+            cy = torch.addcmul(uy[p0:p1], sr, pts.ny[p0:p1], out=by[:k].view(ns, -1))
+            if clamp:  # votes outside the padded accumulator go to its border, outside the crop
+                cx.clamp_(0.0, float(wp - 2))
+                cy.clamp_(0.0, float(hp - 2))
+            fx0 = torch.floor(cx, out=x0[:k].view(ns, -1))
+            fy0 = torch.floor(cy, out=y0[:k].view(ns, -1))
+            ik = idx[:k]
+            if exact:  # y0 * wp + x0 is exact in this float type
+                ik.copy_(torch.addcmul(fx0, fy0, fwp).view(-1))
+            else:
+                ik.copy_(fy0.view(-1)).mul_(wp).add_(fx0.view(-1).long())
+            fx = cx.sub_(fx0).view(-1)
+            fy = cy.sub_(fy0).view(-1)
+            w = torch.mul(pts.weight[p0:p1], wr, out=wv[:k].view(ns, -1)).view(-1)
+            ma = mom[0, :k]
+            mb = mom[1, :k]
+            ma[:, 1] = fx
+            ma.mul_(w[:, None])  # (w, w fx)
+            torch.mul(ma, fy[:, None], out=mb)  # (w fy, w fx fy)
+            acc_a.scatter_add_(0, ik, torch.view_as_complex(ma))
+            acc_b.scatter_add_(0, ik, torch.view_as_complex(mb))
+            mom[0, :k, 0] = 1.0
+        a = torch.view_as_real(acc_a).view(hp, wp, 2)
+        c = torch.view_as_real(acc_b).view(hp, wp, 2)
+        m0, mx, my, mxy = a[..., 0], a[..., 1], c[..., 0], c[..., 1]
+        ys, xs = slice(pad, pad + ha), slice(pad, pad + wa)
+        ym, xm = slice(pad - 1, pad + ha - 1), slice(pad - 1, pad + wa - 1)
+        o = out[b]
+        # tap (0, 0): w (1 - fx) (1 - fy); (0, 1): w fx (1 - fy); (1, 0): w (1 - fx) fy; (1, 1): w fx fy
+        o.copy_(m0[ys, xs]).sub_(mx[ys, xs]).sub_(my[ys, xs]).add_(mxy[ys, xs])
+        o.add_(mx[ys, xm]).sub_(mxy[ys, xm])
+        o.add_(my[ym, xs]).sub_(mxy[ym, xs])
+        o.add_(mxy[ym, xm])
+    return out
+
+
+def _vote_autograd(pts: EdgePoints, ux: torch.Tensor, uy: torch.Tensor, sr: torch.Tensor, wr: torch.Tensor,
+                   batch_size: int, hp: int, wp: int, pad: int, ha: int, wa: int, clamp: bool,
+                   per: int) -> torch.Tensor:
+    """Differentiable voting: the four bilinear taps scattered by ``index_add``
+    (its backward needs only the indices)."""
+    dtype, device = ux.dtype, ux.device
+    n = ux.numel()
+    acc = torch.zeros(batch_size * hp * wp, dtype=dtype, device=device)
+    base = pts.batch * (hp * wp)
     for p0 in range(0, n, per):
         sl = slice(p0, p0 + per)
-        # clamping sends votes outside the image into the padding, where they are dropped
-        cx = torch.addcmul(xp[sl], sr, pts.nx[sl]).clamp(0.0, float(width + 1))
-        cy = torch.addcmul(yp[sl], sr, pts.ny[sl]).clamp(0.0, float(height + 1))
+        cx = torch.addcmul(ux[sl], sr, pts.nx[sl])
+        cy = torch.addcmul(uy[sl], sr, pts.ny[sl])
+        if clamp:
+            cx = cx.clamp(0.0, float(wp - 2))
+            cy = cy.clamp(0.0, float(hp - 2))
         x0 = torch.floor(cx.detach())
         y0 = torch.floor(cy.detach())
-        if float_index:  # y0 * wp + x0 is exact in this float type: one int conversion
-            idx = torch.addcmul(x0, y0, fwp).long().add_(base[sl]).reshape(-1)
-        else:
-            idx = (y0.long() * wp + x0.long() + base[sl]).reshape(-1)
+        idx = (y0.long() * wp + x0.long() + base[sl]).reshape(-1)
         wv = pts.weight[sl] * wr
-        if grad:
-            fx = cx - x0
-            fy = cy - y0
-            w1 = wv * fy
-            w0 = wv - w1
-            w11 = w1 * fx
-            w01 = w0 * fx
-            # in place: the backward of index_add_ needs only the indices
-            acc.index_add_(0, idx, (w0 - w01).reshape(-1))
-            acc.index_add_(0, idx + 1, w01.reshape(-1))
-            acc.index_add_(0, idx + wp, (w1 - w11).reshape(-1))
-            acc.index_add_(0, idx + (wp + 1), w11.reshape(-1))
-        else:
-            fx = cx.sub_(x0)
-            w1 = cy.sub_(y0).mul_(wv)  # fy * wv
-            w0 = wv.sub_(w1)
-            w11 = w1 * fx
-            w10 = w1.sub_(w11)
-            w01 = fx.mul_(w0)
-            w00 = w0.sub_(w01)
-            # the shifted views add at idx + 1, idx + wp, idx + wp + 1
-            acc.index_add_(0, idx, w00.reshape(-1))
-            acc[1:].index_add_(0, idx, w01.reshape(-1))
-            acc[wp:].index_add_(0, idx, w10.reshape(-1))
-            acc[wp + 1:].index_add_(0, idx, w11.reshape(-1))
-    return acc.view(batch_size, hp, wp)[:, 1:height + 1, 1:width + 1]
+        fx = cx - x0
+        fy = cy - y0
+        w1 = wv * fy
+        w0 = wv - w1
+        w11 = w1 * fx
+        w01 = w0 * fx
+        # in place: the backward of index_add_ needs only the indices
+        acc.index_add_(0, torch.cat([idx, idx + 1, idx + wp, idx + (wp + 1)]),
+                       torch.cat([(w0 - w01).reshape(-1), w01.reshape(-1), (w1 - w11).reshape(-1), w11.reshape(-1)]))
+    return acc.view(batch_size, hp, wp)[:, pad:pad + ha, pad:pad + wa]
 
 
 @lru_cache(maxsize=64)

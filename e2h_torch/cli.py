@@ -3,6 +3,8 @@
 Subcommands:
     demo    run the pipeline's stages on a generated frame and write PNGs.
     track   track the red/blue fiducial through a video: DIR/tracks.csv.
+    correct compare a run with a reference run, detect camera changes, correct: DIR/*.csv, *.md, *.png.
+    archive track (and correct) every video of folders or globs, resumably: DIR/summary.md.
 """
 from __future__ import annotations
 
@@ -102,6 +104,43 @@ def cmd_track(args: argparse.Namespace) -> int:
     return 0
 
 
+def _size(text: Optional[str]):
+    if text is None:
+        return None
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--size must be WIDTHxHEIGHT, e.g. 1280x720, got {text!r}") from None
+    if w < 1 or h < 1:
+        raise ValueError(f"--size must be positive, got {text!r}")
+    return h, w
+
+
+def cmd_correct(args: argparse.Namespace) -> int:
+    """Compare CURRENT with REF, detect camera changes, correct, and write the report into DIR."""
+    from .config import load_config
+    from .report import changes_markdown, run_correction
+
+    if args.no_angle and args.no_position:
+        raise ValueError("--no-angle and --no-position together leave nothing to correct")
+    cfg = load_config(args.config)
+    device = _device(args.device)
+    t0 = time.perf_counter()
+    rep = run_correction(args.current, args.reference, args.out, mode=args.mode,
+                         angle=False if args.no_angle else None, position=False if args.no_position else None,
+                         offset=args.offset, image_size=_size(args.size), config=cfg, device=device,
+                         plots=not args.no_plots)
+    r = rep.result
+    h, w = rep.image_size
+    print(f"{args.current} vs reference {args.reference}: {r.note}; mode {r.mode}; image {w}x{h} "
+          f"({rep.image_size_from}); {time.perf_counter() - t0:.1f} s")
+    print(rep.markdown, end="")
+    print(f"{len(r.changes)} camera change(s):")
+    print(changes_markdown(r.changes), end="")
+    print(f"wrote {len(rep.files)} files to {args.out}")
+    return 0
+
+
 def _device(name: str) -> torch.device:
     try:
         dev = torch.device(name)
@@ -131,6 +170,25 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", type=int, default=None, help="frames per batch (default: config video.batch_size)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_track)
+    c = sub.add_parser("correct", help="compare a run with a reference run, detect camera changes and correct them")
+    c.add_argument("current", help="the current run: a video or a tracks.csv")
+    c.add_argument("--reference", required=True, help="the reference run: a video or a tracks.csv")
+    c.add_argument("--out", required=True, help="output folder (created if missing)")
+    c.add_argument("--mode", choices=("first-frame", "segments", "per-frame"), default=None,
+                   help="correction mode (default: config pose.mode, segments)")
+    c.add_argument("--no-angle", action="store_true", help="do not correct the angle")
+    c.add_argument("--no-position", action="store_true", help="do not correct positions")
+    c.add_argument("--offset", type=int, default=None,
+                   help="current frame = reference frame + OFFSET (default: estimated from the motion)")
+    c.add_argument("--size", default=None,
+                   help="image WIDTHxHEIGHT for the rotation centre (default: from a video input, else config)")
+    c.add_argument("--config", default=None, help="YAML config overriding configs/default.yaml values")
+    c.add_argument("--device", default="cpu", help="torch device: cpu, cuda, mps ...")
+    c.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    c.set_defaults(func=cmd_correct)
+    from .archive import add_parser as add_archive_parser
+
+    add_archive_parser(sub)
     return p
 
 
@@ -139,6 +197,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
+    except KeyboardInterrupt:
+        print(f"e2h-torch {args.command}: interrupted", file=sys.stderr)
+        return 130
     except (ValueError, TypeError, FileNotFoundError, OSError, RuntimeError) as exc:
         print(f"e2h-torch {args.command}: error: {exc}", file=sys.stderr)
         return 2

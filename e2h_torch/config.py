@@ -61,6 +61,33 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
         # Frames per batch through the detector.
         "batch_size": 32,
     },
+    "pose": {
+        # Correction: first-frame, segments (one per stretch between camera changes) or per-frame.
+        "mode": "segments",
+        # Apply the angular / the position part of the correction.
+        "angle": True,
+        "position": True,
+        # Current frame = reference frame + offset; null: estimated from the target's motion.
+        "offset": None,
+        # Largest |offset| tried (null: half the shorter run) and the overlap it must leave
+        # (fraction of the shorter run).
+        "max_lag": None,
+        "min_overlap": 0.5,
+        # Image size for the rotation centre when no video tells it (tracks.csv inputs).
+        "width": 1280,
+        "height": 720,
+        "changes": {
+            # Frames in each of the two median windows; also the online latency bound (window - 1).
+            "window": 10,
+            # Threshold in standard errors of the median difference (robust noise scale).
+            "n_sigma": 5.0,
+            # Smallest change reported.
+            "min_step_px": 0.5,
+            "min_step_deg": 0.05,
+            # Fewest frames on either side of a change.
+            "min_segment": 3,
+        },
+    },
 }
 
 

@@ -13,14 +13,15 @@ fast path, on any device.
 """
 from __future__ import annotations
 
+import functools
 import math
-from typing import List, NamedTuple, Tuple
+from typing import Dict, List, NamedTuple, Optional, Tuple
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ._checks import FLOAT_DTYPES, IMAGE_DTYPES, check_finite, check_image, check_number, check_same_device
+from ._checks import FLOAT_DTYPES, IMAGE_DTYPES, check_image, check_number, check_same_device
 from ._hysteresis import _run as _hysteresis_run
 from ._hysteresis import hysteresis
 from .colour import rgb_to_grey
@@ -59,31 +60,39 @@ def gaussian_kernel1d(sigma: float, truncate: float = 3.0, *, dtype: torch.dtype
     return (k / k.sum()).to(dtype=dtype, device=device)
 
 
-def _blur_padded(p: torch.Tensor, sigma: float, truncate: float, border: int) -> torch.Tensor:
-    """Gaussian of an image replicate-padded by ``r + border`` (r: kernel radius; border: 0 or 1).
+def _blur_padded(p: torch.Tensor, taps: List[float], acc: Optional[torch.Tensor] = None,
+                 out: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Separable filter ``taps`` of an image padded by ``r = len(taps) // 2`` on each side.
 
-    Returns the smoothed image with a replicate border of ``border`` pixels,
-    i.e. shape (..., H + 2 border, W + 2 border), in ``p``'s float dtype. The
-    separable kernel is applied with shifted slices (one multiply-add per tap),
-    which on CPU is several times faster than ``conv2d`` with one channel.
+    Shape (..., H + 2 r, W + 2 r) -> (..., H, W), in ``p``'s float dtype (uint8 is
+    cast first). The kernel is applied with shifted slices, one multiply-add per
+    tap, along y then x; on CPU this is several times faster than ``conv2d``
+    with one channel. ``acc`` ((..., H, W + 2 r)) and ``out`` are optional
+    preallocated buffers: the same operations then write into them instead of
+    new tensors (as the strips of :func:`_edge_features` do), which gives the
+    same values.
     """
-    taps: List[float] = gaussian_kernel1d(sigma, truncate, dtype=torch.float64).tolist()
     n = len(taps)
-    h, w = p.shape[-2] - n + 1, p.shape[-1] - n + 1  # H + 2 border, W + 2 border
+    h, w = p.shape[-2] - n + 1, p.shape[-1] - n + 1
     if not p.is_floating_point():
         p = p.to(torch.float32)
-    acc = p[..., 0:h, :] * taps[0]  # along y
+    acc = p[..., 0:h, :] * taps[0] if acc is None else torch.mul(p[..., 0:h, :], taps[0], out=acc)  # along y
     for j in range(1, n):
         acc.add_(p[..., j:j + h, :], alpha=taps[j])
-    out = acc[..., 0:w] * taps[0]  # along x
+    out = acc[..., 0:w] * taps[0] if out is None else torch.mul(acc[..., 0:w], taps[0], out=out)  # along x
     for j in range(1, n):
         out.add_(acc[..., j:j + w], alpha=taps[j])
-    if border:  # (border is 0 or 1) it must replicate the smoothed image, not smooth the padded one
-        out[..., 0, :] = out[..., 1, :]
-        out[..., -1, :] = out[..., -2, :]
-        out[..., :, 0] = out[..., :, 1]
-        out[..., :, -1] = out[..., :, -2]
     return out
+
+
+def _replicate_edges(out: torch.Tensor, top: bool, bottom: bool) -> None:
+    """Overwrite the outer columns (and the outer rows where asked) of ``out`` with their inner neighbours."""
+    if top:
+        out[..., 0, :] = out[..., 1, :]
+    if bottom:
+        out[..., -1, :] = out[..., -2, :]
+    out[..., :, 0] = out[..., :, 1]
+    out[..., :, -1] = out[..., :, -2]
 
 
 def _radius(sigma: float, truncate: float = 3.0) -> int:
@@ -109,17 +118,44 @@ def gaussian_blur(input: torch.Tensor, sigma: float, truncate: float = 3.0) -> t
     check_number(truncate, "truncate", minimum=0.0)
     if sigma == 0 or input.shape[0] == 0:
         return input
-    r = _radius(float(sigma), float(truncate))
-    return _blur_padded(F.pad(input, (r, r, r, r), mode="replicate"), float(sigma), float(truncate), 0)
+    taps = gaussian_kernel1d(float(sigma), float(truncate), dtype=torch.float64).tolist()
+    r = len(taps) // 2
+    return _blur_padded(F.pad(input, (r, r, r, r), mode="replicate"), taps)
 
 
-def _sobel_sums(p: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Unnormalised 3x3 Sobel responses (8 x the derivative) of an image padded by 1."""
-    dx = p[..., :, 2:] - p[..., :, :-2]  # (B, C, H + 2, W)
-    dy = p[..., 2:, :] - p[..., :-2, :]  # (B, C, H, W + 2)
-    sx = (dx[..., :-2, :] + dx[..., 2:, :]).add_(dx[..., 1:-1, :], alpha=2.0)
-    sy = (dy[..., :, :-2] + dy[..., :, 2:]).add_(dy[..., :, 1:-1], alpha=2.0)
-    return sx, sy
+class _Scratch:
+    """Buffers reused from strip to strip, by name (each grows to the largest shape asked)."""
+
+    def __init__(self, dtype: torch.dtype, device: torch.device) -> None:
+        self.dtype, self.device = dtype, device
+        self._flat: Dict[str, torch.Tensor] = {}
+
+    def get(self, name: str, *shape: int, zero: bool = False) -> torch.Tensor:
+        n = math.prod(shape)
+        flat = self._flat.get(name)
+        if flat is None or flat.numel() < n:
+            flat = (torch.zeros if zero else torch.empty)(n, dtype=self.dtype, device=self.device)
+            self._flat[name] = flat
+        return flat[:n].view(shape)
+
+
+def _buf(scratch: Optional[_Scratch], name: str, *shape: int) -> Optional[torch.Tensor]:
+    return None if scratch is None else scratch.get(name, *shape)
+
+
+def _sobel_sums(p: torch.Tensor, scratch: Optional[_Scratch] = None,
+                slots: Tuple[str, str, str, str] = ("", "", "", "")) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Unnormalised 3x3 Sobel responses (8 x the derivative) of an image padded by 1.
+
+    With ``scratch``, p is (N, H + 2, W + 2) and dx, dy, sx, sy are written into
+    its buffers ``slots``.
+    """
+    lead, h, w = p.shape[:-2], p.shape[-2] - 2, p.shape[-1] - 2
+    dx = torch.sub(p[..., :, 2:], p[..., :, :-2], out=_buf(scratch, slots[0], *lead, h + 2, w))
+    dy = torch.sub(p[..., 2:, :], p[..., :-2, :], out=_buf(scratch, slots[1], *lead, h, w + 2))
+    sx = torch.add(dx[..., :-2, :], dx[..., 2:, :], out=_buf(scratch, slots[2], *lead, h, w))
+    sy = torch.add(dy[..., :, :-2], dy[..., :, 2:], out=_buf(scratch, slots[3], *lead, h, w))
+    return sx.add_(dx[..., 1:-1, :], alpha=2.0), sy.add_(dy[..., :, 1:-1], alpha=2.0)
 
 
 def sobel_gradients(input: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -144,36 +180,57 @@ def sobel_gradients(input: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
 
 def _nms(mag: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor) -> torch.Tensor:
     """NMS mask (no checks). ``mag`` may be any increasing function of the magnitude."""
-    return _nms_padded(F.pad(mag, (1, 1, 1, 1)), gx, gy)
+    b, _, h, w = mag.shape
+    scratch = _Scratch(mag.dtype, mag.device)
+    keep = _nms_padded(F.pad(mag, (1, 1, 1, 1)).view(b, h + 2, w + 2), gx.reshape(b, h, w), gy.reshape(b, h, w),
+                       scratch, "E")
+    return keep.view(b, 1, h, w) > 0
 
 
-def _nms_padded(p: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor) -> torch.Tensor:
-    """NMS mask from the magnitude ``p`` with a zero border of 1 pixel (no checks).
+def _nms_padded(p: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor, scratch: _Scratch, out: str) -> torch.Tensor:
+    """NMS of (N, S, W) pixels as a 0 / 1 float mask in ``scratch``'s buffer ``out`` (no checks).
 
-    Outside the image the magnitude counts as 0. Along the quantised gradient
-    direction a pixel is kept when it is strictly greater than its neighbour on
-    the upper / left side and greater than or equal to the one on the lower /
-    right side. Each ``>`` is computed once for a pair of pixels and reused by
-    both: ``m >= next`` is ``not (next > m)``.
+    ``p`` is the magnitude of these pixels with a border of 1 pixel (N, S + 2,
+    W + 2): the neighbouring rows of the image, zeros outside it. Along the
+    quantised gradient direction a pixel is kept when it is strictly greater
+    than its neighbour on the upper / left side and greater than or equal to
+    the one on the lower / right side. Each ``>`` is computed once for a pair
+    of pixels and reused by both: ``m >= next`` is ``not (next > m)``.
+
+    Masks are 0 / 1 values of the magnitude's float dtype rather than bools:
+    comparisons that write floats, and selection by ``lerp`` (exact for
+    weights 0 and 1), are vectorised on CPU where float -> bool comparisons
+    are not, and the mask multiplies the magnitude without a conversion.
+    Scratch buffers: A, B, C, D, E, G, H (``gx``, ``gy`` may be D, E; ``p``
+    must be none of them; ``out`` may be E).
     """
-    gt_h = p[..., 1:-1, 1:] > p[..., 1:-1, :-1]  # (H, W+1): m[y, x] > m[y, x-1]
-    gt_v = p[..., 1:, 1:-1] > p[..., :-1, 1:-1]  # (H+1, W): m[y, x] > m[y-1, x]
-    gt_d = p[..., 1:, 1:] > p[..., :-1, :-1]  # (H+1, W+1): m[y, x] > m[y-1, x-1]
-    gt_a = p[..., 1:, :-1] > p[..., :-1, 1:]  # (H+1, W+1): m[y, x-1] > m[y-1, x]
-    # For bools, a > b is a & ~b.
-    keep_h = gt_h[..., :, :-1] > gt_h[..., :, 1:]  # > left, >= right
-    keep_v = gt_v[..., :-1, :] > gt_v[..., 1:, :]  # > up, >= down
-    keep_d = gt_d[..., :-1, :-1] > gt_d[..., 1:, 1:]  # > up-left, >= down-right
-    keep_a = gt_a[..., :-1, 1:] > gt_a[..., 1:, :-1]  # > up-right, >= down-left
-    slope = gy / gx  # +-inf when gx = 0; NaN when both are 0 (then mag = 0: never kept)
-    down_right = slope > 0  # gx, gy of one sign: the gradient points along +x+y or -x-y
+    n, s, w = gx.shape
+    get = scratch.get
+    # +-inf when gx = 0; NaN when both are 0 (then the magnitude is 0: never kept)
+    slope = torch.div(gy, gx, out=get("A", n, s, w))
+    down_right = torch.gt(slope, 0.0, out=get("B", n, s, w))  # gx, gy of one sign
     steep = slope.abs_()
-    horizontal = steep < _TAN_22_5
-    axis = horizontal | (steep > _TAN_67_5)  # horizontal or vertical
-    # select with xor (c ? a : b == b ^ (c & (a ^ b))): fewer passes than and/or/not
-    keep_axis = keep_v ^ (horizontal & (keep_h ^ keep_v))
-    keep_diag = keep_a ^ (down_right & (keep_d ^ keep_a))
-    return keep_diag ^ (axis & (keep_axis ^ keep_diag))
+    horizontal = torch.lt(steep, _dtype_constant(_TAN_22_5, steep.dtype), out=get("C", n, s, w))
+    vertical = torch.gt(steep, _dtype_constant(_TAN_67_5, steep.dtype), out=steep)
+    # For 0 / 1 masks, a > b is a & ~b: "> the previous neighbour and not < the next one".
+    g = torch.gt(p[:, 1:-1, 1:], p[:, 1:-1, :-1], out=get("D", n, s, w + 1))  # m[y, x] > m[y, x-1]
+    keep_h = torch.gt(g[..., :, :-1], g[..., :, 1:], out=get("E", n, s, w))
+    g = torch.gt(p[:, 1:, 1:-1], p[:, :-1, 1:-1], out=get("D", n, s + 1, w))  # m[y, x] > m[y-1, x]
+    keep_v = torch.gt(g[..., :-1, :], g[..., 1:, :], out=get("G", n, s, w))
+    keep_axis = torch.lerp(keep_v, keep_h, horizontal, out=keep_v)
+    g = torch.gt(p[:, 1:, 1:], p[:, :-1, :-1], out=get("D", n, s + 1, w + 1))  # m[y, x] > m[y-1, x-1]
+    keep_d = torch.gt(g[..., :-1, :-1], g[..., 1:, 1:], out=get("E", n, s, w))
+    g = torch.gt(p[:, 1:, :-1], p[:, :-1, 1:], out=g)  # m[y, x-1] > m[y-1, x]
+    keep_a = torch.gt(g[..., :-1, 1:], g[..., 1:, :-1], out=get("H", n, s, w))
+    keep_diag = torch.lerp(keep_a, keep_d, down_right, out=keep_a)
+    axis = horizontal.add_(vertical)  # the two are exclusive
+    return torch.lerp(keep_diag, keep_axis, axis, out=get(out, n, s, w))
+
+
+@functools.lru_cache(maxsize=None)
+def _dtype_constant(value: float, dtype: torch.dtype) -> float:
+    """``value`` rounded to ``dtype``: compared with a tensor, it then means the same whatever the output dtype."""
+    return torch.tensor(value, dtype=dtype).item()
 
 
 def non_maximum_suppression(magnitude: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor) -> torch.Tensor:
@@ -217,28 +274,27 @@ def non_maximum_suppression(magnitude: torch.Tensor, gx: torch.Tensor, gy: torch
 
 
 class _RidgeMagnitude(torch.autograd.Function):
-    """``scale * sqrt(sx^2 + sy^2) * keep`` from the Sobel sums ``sx``, ``sy``.
+    """The magnitude on the NMS ridge, ``scale * sqrt(sx^2 + sy^2) * keep``, made differentiable.
 
-    ``sq_sum`` is ``sx^2 + sy^2``, computed beforehand (without autograd) for
-    NMS. The gradient is ``scale^2 * keep * (sx, sy) / magnitude`` and 0 where
-    the output is 0: autograd through ``sqrt`` would give NaN (0 * inf) at
-    zero magnitude (flat areas). Kept pixels always have magnitude > 0.
+    ``magnitude`` is computed beforehand without autograd (strip by strip, with
+    NMS) from the Sobel sums ``sx``, ``sy``; this returns it. The gradient is
+    ``scale^2 * keep * (sx, sy) / magnitude`` and 0 where the output is 0:
+    autograd through ``sqrt`` would give NaN (0 * inf) at zero magnitude (flat
+    areas). Kept pixels always have magnitude > 0.
     """
 
     @staticmethod
-    def forward(ctx, sx: torch.Tensor, sy: torch.Tensor, sq_sum: torch.Tensor, scale: float,
-                keep: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
-        # uint8 -> float is a fast cast; bool -> float and float * bool are not (CPU)
-        out = sq_sum.sqrt().mul_(keep.view(torch.uint8).to(sq_sum.dtype)).mul_(scale)
-        ctx.save_for_backward(sx, sy, out)
+    def forward(ctx, sx: torch.Tensor, sy: torch.Tensor, magnitude: torch.Tensor,  # type: ignore[override]
+                scale: float) -> torch.Tensor:
+        ctx.save_for_backward(sx, sy, magnitude)
         ctx.scale = scale
-        return out
+        return magnitude
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
         sx, sy, out = ctx.saved_tensors
         w = (grad * (ctx.scale * ctx.scale)) / torch.where(out > 0, out, torch.full_like(out, math.inf))
-        return w * sx, w * sy, None, None, None
+        return w * sx, w * sy, None, None
 
 
 # --------------------------------------------------------------------------- Canny
@@ -261,6 +317,19 @@ class EdgeFeatures(NamedTuple):
     edges: torch.Tensor
     gx: torch.Tensor
     gy: torch.Tensor
+
+
+def _check_finite(x: torch.Tensor) -> None:
+    """``ValueError`` if float ``input`` holds NaN or infinity (one host-device synchronisation).
+
+    The same test as ``check_finite``, from the minimum and maximum (which NaN
+    propagates to): two vectorised reductions instead of a bool pass and its
+    reduction, which cost more than the rest of Canny on CPU.
+    """
+    if x.is_floating_point() and x.numel() > 0:
+        lo, hi = torch.aminmax(x) if x.dtype in (torch.float32, torch.float64) else torch.aminmax(x.float())
+        if not bool(torch.isfinite(torch.stack([lo, hi])).all()):
+            raise ValueError("input must be finite; it contains NaN or infinity")
 
 
 def _check_params(low_threshold: object, high_threshold: object, sigma: object, relative: object,
@@ -366,7 +435,7 @@ def edge_features(
     """
     check_image(input, "input", dtypes=IMAGE_DTYPES, channels=(1, 3))
     _check_params(low_threshold, high_threshold, sigma, relative, hysteresis)
-    check_finite(input, "input")
+    _check_finite(input)
     out_dtype = torch.float32 if input.dtype == torch.uint8 else input.dtype
     if input.shape[0] == 0:
         b, _, h, w = input.shape
@@ -377,12 +446,28 @@ def edge_features(
     return EdgeFeatures(*f)
 
 
+#: Elements of one strip of :func:`_edge_features` on CPU: its two dozen buffers stay in L2 cache.
+_STRIP_ELEMENTS = 1 << 16
+
+
 def _edge_features(input: torch.Tensor, low: float, high: float, sigma: float, relative: bool, link: bool,
-                   gradients: bool = True):
-    """Unchecked core of :func:`edge_features` (B >= 1). ``gx``, ``gy`` are None unless ``gradients``."""
+                   gradients: bool = True, strip_elements: int = _STRIP_ELEMENTS):
+    """Unchecked core of :func:`edge_features` (B >= 1). ``gx``, ``gy`` are None unless ``gradients``.
+
+    On CPU the image is processed in strips of rows (``strip_elements``
+    pixels each, with the halo of rows that blur, Sobel and NMS need), every
+    step writing into buffers reused from strip to strip: whole-image
+    intermediates would go through main memory at every step. Each pixel gets
+    the same operations as with one strip, so the strip size does not change
+    the results. On other devices one strip holds the whole batch.
+
+    When autograd records (float input that requires grad), blur and Sobel run
+    on the whole image with differentiable operations, and only the masks and
+    the magnitude's values come from the strips.
+    """
     out_dtype = torch.float32 if input.dtype == torch.uint8 else input.dtype
     # Grey image and the factor ``scale`` from its Sobel sums to derivatives of the
-    # [0, 1] image. uint8 grey stays in 0..255 (padded as uint8, cast once), so
+    # [0, 1] image. uint8 grey stays in 0..255 (padded as uint8, cast per strip), so
     # without smoothing the squared Sobel sums are exact integers (as OpenCV's).
     if input.dtype == torch.uint8 and input.shape[1] == 1:
         x, scale = input, 1.0 / (8.0 * 255.0)
@@ -392,42 +477,128 @@ def _edge_features(input: torch.Tensor, low: float, high: float, sigma: float, r
         x, scale = rgb_to_grey(input), 0.125
         if x.dtype in (torch.float16, torch.bfloat16):
             x = x.float()
-    if sigma > 0:
-        r = _radius(sigma)
-        p = _blur_padded(F.pad(x, (r + 1,) * 4, mode="replicate"), sigma, 3.0, border=1)
-    else:
-        p = F.pad(x, (1, 1, 1, 1), mode="replicate")
-        if not p.is_floating_point():
-            p = p.to(torch.float32)
-    sx, sy = _sobel_sums(p)  # (B, 1, H, W), differentiable
-    b, _, h, w = sx.shape
-    # squared raw magnitude, written inside a zero border for NMS (no extra pad pass)
-    sq_padded = sx.new_empty((b, 1, h + 2, w + 2))
-    for border in (sq_padded[..., 0, :], sq_padded[..., -1, :], sq_padded[..., :, 0], sq_padded[..., :, -1]):
-        border.zero_()
-    sq = sq_padded[..., 1:-1, 1:-1]
-    sx_, sy_ = sx.detach(), sy.detach()
-    torch.mul(sx_, sx_, out=sq)
-    sq.addcmul_(sy_, sy_)
-    keep = _nms_padded(sq_padded, sx_, sy_)
+    dtype = torch.float32 if x.dtype == torch.uint8 else x.dtype
+    b, _, h, w = x.shape
+    device = x.device
+    taps = gaussian_kernel1d(sigma, dtype=torch.float64).tolist() if sigma > 0 else None
+    pad = len(taps) // 2 + 1 if taps else 1  # the blur's radius plus Sobel's 1
+    differentiable = torch.is_grad_enabled() and x.requires_grad
 
-    if relative:
-        peak = sq.amax(dim=(1, 2, 3), keepdim=True)
-        low_sq, high_sq = peak * (low * low), peak * (high * high)
+    sx_all = sy_all = src = None
+    if differentiable:  # whole-image blur and Sobel, recorded by autograd
+        p = F.pad(x, (pad,) * 4, mode="replicate")
+        if taps:
+            p = _blur_padded(p, taps)
+            _replicate_edges(p, True, True)
+        sx_all, sy_all = _sobel_sums(p)
     else:
-        low_sq, high_sq = (low / scale) ** 2, (high / scale) ** 2
-    candidates = keep & (sq > low_sq)
-    edges = _hysteresis_run(candidates, candidates & (sq > high_sq)) if link else candidates
+        src = F.pad(x, (pad,) * 4, mode="replicate").view(b, h + 2 * pad, w + 2 * pad)
 
-    magnitude = _RidgeMagnitude.apply(sx, sy, sq, scale, keep)
+    # (autograd's magnitude is made from the compute dtype's, then cast as the other outputs)
+    magnitude = torch.empty((b, 1, h, w), dtype=dtype if differentiable else out_dtype, device=device)
+    cand = torch.empty((b, 1, h, w), dtype=torch.bool, device=device)
+    strong = torch.empty((b, 1, h, w), dtype=torch.bool, device=device)
     gx = gy = None
-    if gradients:
-        gx, gy = sx * scale, sy * scale
-        if gx.dtype != out_dtype:
-            gx, gy = gx.to(out_dtype), gy.to(out_dtype)
-    if magnitude.dtype != out_dtype:
-        magnitude = magnitude.to(out_dtype)
+    if gradients and not differentiable:
+        gx, gy = torch.empty_like(magnitude), torch.empty_like(magnitude)
+    if relative:  # thresholds need the whole image's peak: keep sq * keep for the end
+        ridge_sq = torch.empty((b, h, w), dtype=dtype, device=device)
+        peak = torch.zeros((b, 1, 1), dtype=dtype, device=device)
+        low_sq = high_sq = 0.0
+    else:
+        low_sq, high_sq = _dtype_constant((low / scale) ** 2, dtype), _dtype_constant((high / scale) ** 2, dtype)
+
+    if device.type == "cpu":
+        group, rows = 1, max(1, min(h, strip_elements // (w + 2)))
+    else:
+        group, rows = b, h
+    scratch = _Scratch(dtype, device)
+    one = torch.ones((), dtype=dtype, device=device)
+    for i in range(0, b, group):
+        images = slice(i, i + group)
+        n = min(group, b - i)
+        for y0 in range(0, h, rows):
+            y1 = min(h, y0 + rows)
+            s = y1 - y0
+            ya, yb = max(y0 - 1, 0), min(y1 + 1, h)  # Sobel rows: the strip and its neighbours
+            if differentiable:
+                sx, sy = sx_all[images, 0, ya:yb].detach(), sy_all[images, 0, ya:yb].detach()
+            else:
+                sx, sy = _strip_sobel(src[images], taps, ya, yb, h, scratch)
+            # squared raw magnitude inside a zero border for NMS (buffer F; columns 0 and w + 1 stay 0)
+            sq = scratch.get("F", n, s + 2, w + 2, zero=True)
+            top = 1 if y0 == 0 else 0
+            if top:
+                sq[:, 0].zero_()
+            if yb == y1:
+                sq[:, -1].zero_()
+            torch.mul(sx, sx, out=sq[:, top:top + yb - ya, 1:-1]).addcmul_(sy, sy)
+            sxc, syc = sx[:, y0 - ya:y1 - ya], sy[:, y0 - ya:y1 - ya]
+            if gx is not None:
+                _mul_into(sxc, scale, gx[images, 0, y0:y1], scratch)
+                _mul_into(syc, scale, gy[images, 0, y0:y1], scratch)
+            keep = _nms_padded(sq, sxc, syc, scratch, "E")
+            # sq * keep: the magnitude on the ridge, and "on the ridge and > t" is sq * keep > t (t >= 0)
+            sq = sq[:, 1:-1, 1:-1]
+            kq = torch.mul(sq, keep, out=ridge_sq[images, y0:y1] if relative else scratch.get("A", n, s, w))
+            # sqrt(sq) * keep, through 1 where keep = 0: sqrt(0) is ~20x slower than sqrt(1) on CPU
+            root = torch.lerp(one, kq, keep, out=scratch.get("B", n, s, w)).sqrt_().mul_(keep)
+            _mul_into(root, scale, magnitude[images, 0, y0:y1], scratch)
+            if relative:
+                torch.maximum(peak[images], sq.amax(dim=(1, 2), keepdim=True), out=peak[images])
+            else:  # float comparisons, then a fast float -> bool copy: a float -> bool comparison is slower
+                cand[images, 0, y0:y1].copy_(torch.gt(kq, low_sq, out=scratch.get("C", n, s, w)))
+                strong[images, 0, y0:y1].copy_(torch.gt(kq, high_sq, out=scratch.get("C", n, s, w)))
+    if relative:
+        cand[:, 0] = ridge_sq > peak * (low * low)
+        strong[:, 0] = ridge_sq > peak * (high * high)
+    edges = _hysteresis_run(cand, strong) if link else cand
+
+    if differentiable:
+        magnitude = _RidgeMagnitude.apply(sx_all, sy_all, magnitude, scale)
+        if magnitude.dtype != out_dtype:
+            magnitude = magnitude.to(out_dtype)
+        if gradients:
+            gx, gy = sx_all * scale, sy_all * scale
+            if gx.dtype != out_dtype:
+                gx, gy = gx.to(out_dtype), gy.to(out_dtype)
     return magnitude, edges, gx, gy
+
+
+def _mul_into(a: torch.Tensor, scale: float, out: torch.Tensor, scratch: _Scratch) -> None:
+    """``out[...] = a * scale``, computed in ``a``'s dtype whatever ``out``'s."""
+    if out.dtype == a.dtype:
+        torch.mul(a, scale, out=out)
+    else:
+        out.copy_(torch.mul(a, scale, out=scratch.get("cast", *a.shape)))  # not a buffer of the pipeline
+
+
+def _strip_sobel(src: torch.Tensor, taps: Optional[List[float]], ya: int, yb: int, h: int,
+                 scratch: _Scratch) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Sobel sums (N, yb - ya, W) of image rows ``ya:yb`` of ``src``, the replicate-padded input.
+
+    ``src`` (N, H + 2 q, W + 2 q) is padded by q = 1 without blur, else by the
+    blur's radius + 1; the smoothed image is replicate-padded by 1 (the
+    smoothed border pixels are repeated, the padded input is not smoothed).
+    Rows ``ya - 1 .. yb`` of the (padded) smoothed image are computed.
+    """
+    n, _, wq = src.shape
+    if taps is None:
+        p = src[:, ya:yb + 2]
+        if not p.is_floating_point():
+            p = scratch.get("A", n, yb - ya + 2, wq).copy_(p)
+        return _sobel_sums(p, scratch, ("B", "C", "D", "E"))
+    k = len(taps)
+    w = wq - k - 1  # image width
+    ka, kb = ya, yb + 2  # rows of the padded smoothed image (row 0: the border above the image)
+    lo, hi = max(ka, 1), min(kb, h + 1)  # of them, rows inside the image
+    rows = src[:, lo:hi + k - 1]
+    if not rows.is_floating_point():
+        rows = scratch.get("A", n, hi - lo + k - 1, wq).copy_(rows)
+    p = scratch.get("C", n, kb - ka, w + 2)
+    _blur_padded(rows, taps, scratch.get("B", n, hi - lo, wq), p[:, lo - ka:hi - ka])
+    _replicate_edges(p, ka < lo, kb > hi)
+    return _sobel_sums(p, scratch, ("A", "B", "D", "E"))
 
 
 def canny(
@@ -481,7 +652,7 @@ def canny(
     """
     check_image(input, "input", dtypes=IMAGE_DTYPES, channels=(1, 3))
     _check_params(low_threshold, high_threshold, sigma, relative, hysteresis)
-    check_finite(input, "input")
+    _check_finite(input)
     if input.shape[0] == 0:
         f = edge_features(input, low_threshold, high_threshold, sigma, relative=relative, hysteresis=hysteresis)
         return f.magnitude, f.edges

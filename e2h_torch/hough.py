@@ -100,7 +100,8 @@ from torch import nn
 from ._checks import FLOAT_DTYPES, IMAGE_DTYPES, check_choice, check_image, check_number, check_same_device, check_tensor
 from ._hough_peaks import accumulator_peaks, centroid3, greedy_min_distance
 from ._hough_radius import circle_support, fit_circle, gather_windows, radial_histogram_radius
-from ._hough_vote import EdgePoints, edge_points, get_edge_features, radius_samples, unit_edge_strength, vote_centres
+from ._hough_vote import (EdgePoints, acc_to_image, accumulator_factor, edge_points, get_edge_features, radius_samples,
+                          unit_edge_strength, vote_centres)
 
 __all__ = ["HoughResult", "hough_circles", "hough_circles_from_gradients", "CircleHough", "radius_bands", "unit_edge_strength"]
 
@@ -363,29 +364,29 @@ def _empty(b: int, k: int, dtype: torch.dtype, device: torch.device) -> HoughRes
 
 class _Prepared(NamedTuple):
     pts: EdgePoints
-    wmap: torch.Tensor  # (B, H, W) point weights, 0 off edges
-    omap: torch.Tensor  # (B, H, W) sub-pixel offsets
-    gx: torch.Tensor  # (B, H, W)
-    gy: torch.Tensor
+    pid: torch.Tensor  # (B, H, W) int32: 1 + index of the pixel's edge point in pts, 0 off edges
 
 
 def _prepare(magnitude: torch.Tensor, edges: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor,
              unit: float) -> _Prepared:
     b, _, h, w = magnitude.shape
     pts = edge_points(magnitude, gx, gy, edges, unit=unit)
-    n_all = b * h * w
-    z = torch.zeros(n_all, dtype=magnitude.dtype, device=magnitude.device)
-    wmap = z.index_put((pts.flat,), pts.weight).view(b, h, w)
-    omap = z.index_put((pts.flat,), pts.offset).view(b, h, w)
-    return _Prepared(pts, wmap, omap, gx[:, 0], gy[:, 0])
+    n = pts.flat.numel()
+    if n >= 2 ** 31 - 1:
+        raise ValueError(f"too many edge pixels ({n})")
+    pid = torch.zeros(b * h * w, dtype=torch.int32, device=magnitude.device)
+    pid[pts.flat] = torch.arange(1, n + 1, dtype=torch.int32, device=magnitude.device)
+    return _Prepared(pts, pid.view(b, h, w))
 
 
 def _merge(parts: List[_Prepared], h: int, w: int) -> _Prepared:
-    """Concatenate sub-batch preparations (image indices shifted)."""
+    """Concatenate sub-batch preparations (image and point indices shifted)."""
     if len(parts) == 1:
         return parts[0]
     fields: List[List[torch.Tensor]] = [[] for _ in EdgePoints._fields]
+    pids = []
     b0 = 0
+    n0 = 0
     for p in parts:
         for i, name in enumerate(EdgePoints._fields):
             t = getattr(p.pts, name)
@@ -394,34 +395,37 @@ def _merge(parts: List[_Prepared], h: int, w: int) -> _Prepared:
             elif name == "flat":
                 t = t + b0 * h * w
             fields[i].append(t)
-        b0 += p.wmap.shape[0]
+        pids.append(torch.where(p.pid > 0, p.pid + n0, p.pid))
+        b0 += p.pid.shape[0]
+        n0 += p.pts.flat.numel()
     pts = EdgePoints(*(torch.cat(f) for f in fields))
-    return _Prepared(pts, *(torch.cat([getattr(p, n) for p in parts]) for n in ("wmap", "omap", "gx", "gy")))
+    return _Prepared(pts, torch.cat(pids))
 
 
 def _search(prep: _Prepared, b: int, h: int, w: int, r_min: float, r_max: float, k: int, min_distance: float,
             threshold: float, polarity: str, refine: str, radius_step: float, candidate_fraction: float,
             edge_sigma: Optional[float]) -> HoughResult:
     """Stages 1-6 on prepared edge points (see the module doc)."""
-    pts, wmap, omap, gx2, gy2 = prep
+    pts, pid = prep
     del prep
-    dtype, dev = wmap.dtype, wmap.device
+    dtype, dev = pts.x.dtype, pts.x.device
     signs, sign = _SIGNS[polarity]
     n_cand = max(4 * k, k + 16)
     n_keep = 2 * k + 8
     cs, rs, ss, oks = [], [], [], []
     for lo, hi in radius_bands(r_min, r_max):
         radii = radius_samples(lo, hi, radius_step)
-        acc = vote_centres(pts, b, h, w, radii, signs)
-        full = min(3.0, (hi - lo) + 1.0)  # box-sum mass of an ideal circle (see vote_centres)
+        f = accumulator_factor(lo)
+        acc = vote_centres(pts, b, h, w, radii, signs, factor=f)
+        full = min(3.0 * f, (hi - lo) + f)  # box-sum mass of an ideal circle (see vote_centres)
         xi, yi, sc, alive = accumulator_peaks(acc, n_cand, candidate_fraction * threshold, scale=3.0 / full)
-        c0 = centroid3(acc, xi, yi)
+        c0 = acc_to_image(centroid3(acc, xi, yi), f)
         del acc
         keep = greedy_min_distance(c0, sc, alive, max(0.0, min_distance - 2.0))
         top_s, top = torch.topk(torch.where(keep, sc, torch.full_like(sc, -1.0)), min(n_keep, sc.shape[1]), dim=1)
         alive = top_s > 0
         c0 = torch.gather(c0, 1, top[..., None].expand(-1, -1, 2))
-        win = gather_windows(wmap, omap, gx2, gy2, c0, lo - 3.0, hi + 3.0)
+        win = gather_windows(pid, pts, c0, lo - 3.0, hi + 3.0)
         r0, support = radial_histogram_radius(win, c0, lo, hi, sign)
         if refine == "fit":
             c1, r1, _ = fit_circle(win, c0, r0, sign)

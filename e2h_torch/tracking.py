@@ -173,6 +173,7 @@ def track_video(
     device: Union[str, torch.device] = "cpu",
     batch_size: Optional[int] = None,
     progress: Optional[bool] = False,
+    on_frames: Optional[Callable[[int], None]] = None,
 ) -> Track:
     """Track the fiducial through a video file.
 
@@ -183,6 +184,8 @@ def track_video(
         device: where the detector runs.
         batch_size: frames per batch (default: the config's ``video.batch_size``).
         progress: show progress on stderr (None: only on a terminal).
+        on_frames: called with the number of frames after each batch (for
+            progress reporting across processes).
 
     Returns:
         :class:`Track`. Raises :class:`~e2h_torch.io.VideoError` for an
@@ -198,8 +201,13 @@ def track_video(
     with reader:
         bar = _Progress(reader.info.frame_count, Path(path).name,
                         enabled=None if progress is None else bool(progress))
+        def on_chunk(n: int) -> None:
+            bar.update(n)
+            if on_frames is not None:
+                on_frames(n)
+
         try:
-            cols = track_frames(det, reader, device, on_chunk=bar.update)
+            cols = track_frames(det, reader, device, on_chunk=on_chunk)
         finally:
             bar.close()
     cal = Calibration(cfg["calibration"]["um_per_px"])

@@ -1,0 +1,758 @@
+"""Reference pose: errors against a reference run, the camera's 2-D rigid change, correction.
+
+A camera transform is a tensor ``(..., 3)`` of ``(dtheta_deg, dx_px, dy_px)``
+with the meaning of DESIGN.md: a point seen at ``p_ref`` by the reference
+camera is seen at ``p_current = R(dtheta) (p_ref - c) + c + (dx, dy)`` by the
+current one, ``c = ((W - 1) / 2, (H - 1) / 2)``. Corrections apply the inverse.
+
+A rigid camera change and the target's own motion are confounded within one
+frame, so the current run is compared with the reference *at the same moment
+of the repeated motion program*: current frame ``f + offset`` with reference
+frame ``f`` (:func:`estimate_offset` finds the offset). The per-frame rigid
+transform between the two (:func:`rigid_from_pairs`, closed form from the red
+and blue centres) is then the camera change. With a single-frame reference
+(a reference pose), every current frame is compared with it; that is only
+meaningful while the target stands still.
+
+Correction modes (:data:`MODES`): ``first-frame`` (one transform, measured at
+the first frame where the target is found in both runs, for all frames: the
+seed's shortcut), ``segments`` (one robust estimate, the median, per stretch
+between detected camera changes), ``per-frame`` (each frame's own transform;
+frames without one take their segment's). Note that ``per-frame`` maps every
+current frame exactly onto the reference's midpoint and angle, so it also
+removes the machine's own positioning errors; ``segments`` is the mode that
+measures them.
+
+The angular and the position part of a correction can be switched separately
+(:func:`correct_points`): the position part moves the target's midpoint to
+where the full correction puts it, the angular part turns the target about
+its midpoint by ``-dtheta``; both together are the exact inverse transform.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+from torch import nn
+
+from ._checks import check_choice, check_number, check_tensor
+from .calibration import Calibration
+from .changes import CameraChange, detect_changes, segment_index
+from .tracking import TRACK_COLUMNS, Track
+
+__all__ = [
+    "MODES", "ERROR_NAMES", "image_center", "wrap_deg", "rigid_from_pairs", "apply_rigid", "invert_rigid",
+    "compose_rigid", "inverse_params", "correct_points", "pose_errors", "warp_frames", "align_indices",
+    "OffsetEstimate", "estimate_offset", "estimate_camera", "PoseResult", "ReferencePose", "track_from_columns",
+    "read_tracks_csv",
+]
+
+MODES = ("first-frame", "segments", "per-frame")
+#: The error columns, in order: reference - current, px (and degrees for theta).
+ERROR_NAMES = ("x_red", "y_red", "x_blue", "y_blue", "theta_deg")
+
+
+# ----------------------------------------------------------------------------- geometry
+
+def image_center(height: int, width: int, *, dtype: torch.dtype = torch.float64,
+                 device: Union[str, torch.device, None] = None) -> torch.Tensor:
+    """``c = ((W - 1) / 2, (H - 1) / 2)`` as a (2,) tensor."""
+    check_number(height, "height", minimum=0, strict=True, integer=True)
+    check_number(width, "width", minimum=0, strict=True, integer=True)
+    return torch.tensor([(width - 1) / 2.0, (height - 1) / 2.0], dtype=dtype, device=device)
+
+
+def wrap_deg(angle: torch.Tensor) -> torch.Tensor:
+    """Angles wrapped into [-180, 180) degrees."""
+    return torch.remainder(angle + 180.0, 360.0) - 180.0
+
+
+def _rot(points: torch.Tensor, theta_rad: torch.Tensor) -> torch.Tensor:
+    """Rotate (..., 2) points by (...) angles (broadcast over the point's leading dims)."""
+    cos, sin = torch.cos(theta_rad)[..., None], torch.sin(theta_rad)[..., None]
+    x, y = points[..., :1], points[..., 1:]
+    return torch.cat([cos * x - sin * y, sin * x + cos * y], dim=-1)
+
+
+def _bcast(camera: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """View a (T, 3) camera so that it broadcasts against (T, ..., 2) points."""
+    return camera.reshape(camera.shape[:-1] + (1,) * (points.dim() - camera.dim()) + (3,))
+
+
+def apply_rigid(points: torch.Tensor, camera: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
+    """Reference-camera points to current-camera points: ``R(dtheta)(p - c) + c + d``.
+
+    Args:
+        points: (T, ..., 2) positions (x, y), px.
+        camera: (T, 3) or (3,) transforms (dtheta_deg, dx_px, dy_px).
+        center: (2,) rotation centre c.
+    """
+    cam = _bcast(camera, points)
+    return _rot(points - center, torch.deg2rad(cam[..., 0])) + center + cam[..., 1:]
+
+
+def invert_rigid(points: torch.Tensor, camera: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
+    """Current-camera points back to the reference camera: ``R(-dtheta)(p - c - d) + c``."""
+    cam = _bcast(camera, points)
+    return _rot(points - center - cam[..., 1:], -torch.deg2rad(cam[..., 0])) + center
+
+
+def compose_rigid(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Parameters of ``T_a o T_b`` (first b, then a), both about the same centre."""
+    th = a[..., 0] + b[..., 0]
+    d = _rot(b[..., 1:], torch.deg2rad(a[..., 0])) + a[..., 1:]
+    return torch.cat([th[..., None], d], dim=-1)
+
+
+def inverse_params(camera: torch.Tensor) -> torch.Tensor:
+    """Parameters of ``T^-1`` about the same centre: (-dtheta, -R(-dtheta) d)."""
+    th = -camera[..., 0]
+    d = -_rot(camera[..., 1:], torch.deg2rad(th))
+    return torch.cat([th[..., None], d], dim=-1)
+
+
+def rigid_from_pairs(
+    ref_red: torch.Tensor,
+    ref_blue: torch.Tensor,
+    cur_red: torch.Tensor,
+    cur_blue: torch.Tensor,
+    center: torch.Tensor,
+    mask: Optional[torch.Tensor] = None,
+    weight: Optional[torch.Tensor] = None,
+    eps: float = 1e-6,
+) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The rigid transform mapping each reference pair of centres onto the current pair.
+
+    Closed form, batched: ``dtheta = atan2(v_ref x v_cur, v_ref . v_cur)`` with
+    ``v = red - blue``, and the translation that maps the (weighted) midpoint:
+    ``d = m_cur - c - R(dtheta)(m_ref - c)``. For two points this is the
+    least-squares rigid fit for any positive weights.
+
+    Frames where an input is not finite, ``mask`` is False, a red-blue
+    distance is below ``eps`` or the weights sum to zero are invalid: their
+    output is 0 and ``valid`` False. Inputs are replaced by safe values
+    *before* any arithmetic, so neither NaN values nor NaN gradients leak.
+
+    Args:
+        ref_red, ref_blue, cur_red, cur_blue: (..., 2) centres, px.
+        center: (2,) rotation centre c (:func:`image_center`).
+        mask: (...) bool, frames to use.
+        weight: (..., 2) non-negative weights of (red, blue) for the midpoint.
+
+    Returns:
+        ``(camera, valid)``: (..., 3) (dtheta_deg, dx_px, dy_px) and (...) bool.
+    """
+    for name, t in (("ref_red", ref_red), ("ref_blue", ref_blue), ("cur_red", cur_red), ("cur_blue", cur_blue)):
+        check_tensor(t, name)
+        if t.shape[-1:] != (2,):
+            raise ValueError(f"{name} must have shape (..., 2), got {tuple(t.shape)}")
+    shape = torch.broadcast_shapes(ref_red.shape, ref_blue.shape, cur_red.shape, cur_blue.shape)
+    pts = torch.stack([p.expand(shape) for p in (ref_red, ref_blue, cur_red, cur_blue)], dim=-2)  # (..., 4, 2)
+    valid = torch.isfinite(pts).all(dim=-1).all(dim=-1)
+    if mask is not None:
+        valid = valid & mask.to(torch.bool)
+    safe = torch.tensor([[1.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 0.0]], dtype=pts.dtype, device=pts.device)
+    pts = torch.where(valid[..., None, None], pts, safe)
+    v_ref, v_cur = pts[..., 0, :] - pts[..., 1, :], pts[..., 2, :] - pts[..., 3, :]
+    long_enough = ((v_ref * v_ref).sum(-1) > eps * eps) & ((v_cur * v_cur).sum(-1) > eps * eps)
+    if weight is not None:
+        w = weight.to(pts.dtype).expand(shape)
+        valid = valid & torch.isfinite(w).all(-1) & (w >= 0).all(-1) & (w.sum(-1) > 0)
+        w = torch.where(valid[..., None], w, torch.ones_like(w))
+    else:
+        w = torch.ones(shape, dtype=pts.dtype, device=pts.device)
+    valid = valid & long_enough
+    unit = torch.tensor([1.0, 0.0], dtype=pts.dtype, device=pts.device)
+    v_ref = torch.where(valid[..., None], v_ref, unit)
+    v_cur = torch.where(valid[..., None], v_cur, unit)
+    cross = v_ref[..., 0] * v_cur[..., 1] - v_ref[..., 1] * v_cur[..., 0]
+    dot = (v_ref * v_cur).sum(-1)
+    ang = torch.atan2(cross, dot)
+    wr, wb = w[..., :1], w[..., 1:]
+    m_ref = (wr * pts[..., 0, :] + wb * pts[..., 1, :]) / (wr + wb)
+    m_cur = (wr * pts[..., 2, :] + wb * pts[..., 3, :]) / (wr + wb)
+    d = m_cur - center - _rot(m_ref - center, ang)
+    cam = torch.cat([torch.rad2deg(ang)[..., None], d], dim=-1)
+    return torch.where(valid[..., None], cam, torch.zeros_like(cam)), valid
+
+
+def _pivot(red: torch.Tensor, blue: torch.Tensor) -> torch.Tensor:
+    """Midpoint of the found (finite) disks; the origin where none is."""
+    fr = torch.isfinite(red).all(-1, keepdim=True)
+    fb = torch.isfinite(blue).all(-1, keepdim=True)
+    r = torch.where(fr, red, torch.zeros_like(red))
+    b = torch.where(fb, blue, torch.zeros_like(blue))
+    n = (fr.to(red.dtype) + fb.to(red.dtype)).clamp_min(1.0)
+    return (r + b) / n
+
+
+def correct_points(
+    red: torch.Tensor,
+    blue: torch.Tensor,
+    camera: torch.Tensor,
+    center: torch.Tensor,
+    *,
+    angle: bool = True,
+    position: bool = True,
+) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Undo a camera transform on the current run's disk centres.
+
+    Both parts: the exact inverse transform ``R(-dtheta)(p - c - d) + c``.
+    Position only: the target is translated so that its midpoint ``m`` lands
+    on ``T^-1(m)`` (its angle is kept). Angle only: the target is turned by
+    ``-dtheta`` about its midpoint (its midpoint is kept). The midpoint is
+    that of the found disks (one disk alone is its own pivot). Missing disks
+    (NaN) stay NaN.
+
+    Args:
+        red, blue: (T, 2) current centres, px; camera: (T, 3) or (3,).
+
+    Returns:
+        Corrected ``(red, blue)``.
+    """
+    if not (angle or position):
+        return red.clone(), blue.clone()
+    cam = camera.expand(red.shape[:-1] + (3,)) if camera.dim() == 1 else camera
+    if angle and position:
+        return invert_rigid(red, cam, center), invert_rigid(blue, cam, center)
+    m = _pivot(red, blue)
+    if position:
+        shift = invert_rigid(m, cam, center) - m
+        return red + shift, blue + shift
+    th = -torch.deg2rad(cam[..., 0])
+    return _rot(red - m, th) + m, _rot(blue - m, th) + m
+
+
+def _theta(red: torch.Tensor, blue: torch.Tensor) -> torch.Tensor:
+    v = red - blue
+    return torch.rad2deg(torch.atan2(v[..., 1], v[..., 0]))
+
+
+def pose_errors(ref_red: torch.Tensor, ref_blue: torch.Tensor, cur_red: torch.Tensor,
+                cur_blue: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Errors as in the seed's tables: reference - current.
+
+    Returns:
+        ``(errors, valid)``: (T, 5) columns :data:`ERROR_NAMES` (px, px, px,
+        px, degrees wrapped into [-180, 180)) with 0 where invalid, and (T, 5)
+        bool: the disk found in both (theta: both disks in both).
+    """
+    fr = torch.isfinite(ref_red).all(-1) & torch.isfinite(cur_red).all(-1)
+    fb = torch.isfinite(ref_blue).all(-1) & torch.isfinite(cur_blue).all(-1)
+    z = torch.zeros_like(ref_red)
+    dr = torch.where(fr[..., None], ref_red, z) - torch.where(fr[..., None], cur_red, z)
+    db = torch.where(fb[..., None], ref_blue, z) - torch.where(fb[..., None], cur_blue, z)
+    both = fr & fb
+    one = torch.tensor([1.0, 0.0], dtype=ref_red.dtype, device=ref_red.device)
+    safe = lambda p: torch.where(both[..., None], p, one)  # noqa: E731
+    zero = torch.zeros_like(one)
+    vr = safe(ref_red) - torch.where(both[..., None], ref_blue, zero)
+    vc = safe(cur_red) - torch.where(both[..., None], cur_blue, zero)
+    dth = torch.rad2deg(torch.atan2(vc[..., 0] * vr[..., 1] - vc[..., 1] * vr[..., 0], (vr * vc).sum(-1)))
+    dth = torch.where(both, dth, torch.zeros_like(dth))
+    err = torch.stack([dr[..., 0], dr[..., 1], db[..., 0], db[..., 1], dth], dim=-1)
+    valid = torch.stack([fr, fr, fb, fb, both], dim=-1)
+    return err, valid
+
+
+def warp_frames(frames: torch.Tensor, camera: torch.Tensor, *, inverse: bool = True, mode: str = "bilinear",
+                padding_mode: str = "zeros") -> torch.Tensor:
+    """Warp whole frames by camera transforms, in one batch (kornia ``warp_affine``).
+
+    Args:
+        frames: (B, C, H, W) uint8 or float images of the current camera.
+        camera: (B, 3) or (3,) transforms (dtheta_deg, dx_px, dy_px).
+        inverse: True (default): undo the transform (current -> reference
+            view); False: apply it (reference -> current view).
+
+    Returns:
+        (B, C, H, W) frames, same dtype (uint8 is rounded).
+    """
+    from kornia.geometry.transform import warp_affine
+
+    from ._checks import check_image
+
+    check_image(frames, "frames")
+    b, _, h, w = frames.shape
+    cam = camera.to(frames.device, torch.float64)
+    cam = cam.expand(b, 3) if cam.dim() == 1 else cam
+    if cam.shape != (b, 3):
+        raise ValueError(f"camera must have shape ({b}, 3) or (3,), got {tuple(camera.shape)}")
+    if inverse:
+        cam = inverse_params(cam)
+    c = image_center(h, w, device=frames.device)
+    th = torch.deg2rad(cam[:, 0])
+    rot = torch.stack([torch.stack([torch.cos(th), -torch.sin(th)], -1),
+                       torch.stack([torch.sin(th), torch.cos(th)], -1)], dim=-2)  # (B, 2, 2)
+    t = c + cam[:, 1:] - (rot @ c)
+    m = torch.cat([rot, t[:, :, None]], dim=-1)  # maps source (input) pixels to output pixels
+    x = frames.float() if not frames.is_floating_point() else frames
+    out = warp_affine(x, m.to(x.dtype), (h, w), mode=mode, padding_mode=padding_mode, align_corners=True)
+    if frames.dtype == torch.uint8:
+        return out.round().clamp(0, 255).to(torch.uint8)
+    return out.to(frames.dtype)
+
+
+# ----------------------------------------------------------------------------- time alignment
+
+def align_indices(ref_frame: torch.Tensor, cur_frame: torch.Tensor, offset: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Row pairs ``(i_ref, i_cur)`` with ``cur_frame[i_cur] == ref_frame[i_ref] + offset``, in current order."""
+    rf = ref_frame.to(torch.int64).cpu()
+    cf = cur_frame.to(torch.int64).cpu()
+    order = torch.argsort(rf)
+    rs = rf[order]
+    want = cf - int(offset)
+    pos = torch.searchsorted(rs, want).clamp(max=max(len(rs) - 1, 0))
+    hit = (rs[pos] == want) if len(rs) else torch.zeros_like(want, dtype=torch.bool)
+    i_cur = torch.nonzero(hit).flatten()
+    return order[pos[i_cur]], i_cur
+
+
+@dataclass
+class OffsetEstimate:
+    """The frame offset between two runs (current frame = reference frame + offset).
+
+    Attributes:
+        offset: the chosen offset.
+        ambiguous: True when no lag matched clearly better than the others (a
+            target that does not move): then ``offset`` is the lag nearest 0.
+        lags, costs: the lags tried and their mismatch (px^2).
+    """
+
+    offset: int
+    ambiguous: bool
+    lags: np.ndarray
+    costs: np.ndarray
+
+
+def _dense(track: Track) -> Tuple[int, np.ndarray]:
+    """(first frame, (F, 3) series: midpoint x, y and theta in rad, NaN where not both found)."""
+    f = track.frame.cpu().numpy().astype(np.int64)
+    f0 = int(f.min())
+    out = np.full((int(f.max()) - f0 + 1, 3), np.nan)
+    both = track.found.all(1).cpu().numpy() & np.isfinite(track.red.numpy()).all(1) & np.isfinite(track.blue.numpy()).all(1)
+    red, blue = track.red.double().numpy(), track.blue.double().numpy()
+    mid = 0.5 * (red + blue)
+    th = np.arctan2(red[:, 1] - blue[:, 1], red[:, 0] - blue[:, 0])
+    rows = f[both] - f0
+    out[rows, 0:2] = mid[both]
+    out[rows, 2] = th[both]
+    return f0, out
+
+
+def estimate_offset(reference: Track, current: Track, *, max_lag: Optional[int] = None,
+                    min_overlap: float = 0.5, spans: Sequence[int] = (5, 25)) -> OffsetEstimate:
+    """Estimate the frame offset of the current run against the reference run.
+
+    For each integer lag, the target's motion over ``spans`` frames
+    (midpoint displacement and turn, the turn as px at the disks' radius of
+    the target: half the red-blue distance) is compared between the two runs
+    over their overlap; the camera's own (constant) rotation is removed
+    first. The cost is a trimmed mean (lowest 80 %) of the squared
+    mismatches, so a camera bump in one run does not matter (spans longer
+    than a tenth of the overlap are skipped for that reason).
+
+    A target that turns at a constant rate about a fixed point (the
+    ``rotation`` program) cannot be aligned this way: a time shift of such a
+    motion *is* a rigid transform. Such cases, and a target at rest, come
+    back ``ambiguous`` with the lag nearest 0; pass the offset explicitly.
+
+    Args:
+        max_lag: largest |offset| tried (default: half the shorter run).
+        min_overlap: fewest overlapping frames, as a fraction of the shorter run.
+
+    Raises:
+        ValueError: no lag leaves enough overlap with the target found.
+    """
+    check_number(min_overlap, "min_overlap", minimum=0.0, strict=True)
+    r0, R = _dense(reference)
+    c0, C = _dense(current)
+    n = min(len(R), len(C))
+    if max_lag is None:
+        max_lag = max(n // 2, 0)
+    check_number(max_lag, "max_lag", minimum=0, integer=True)
+    ok_r = np.isfinite(R).all(1)
+    ok_c = np.isfinite(C).all(1)
+    if not ok_r.any() or not ok_c.any():
+        raise ValueError("cannot align the runs in time: the target is never found (both disks) in "
+                         f"{'the reference' if not ok_r.any() else 'the current run'}")
+    red, blue = reference.red.double().numpy(), reference.blue.double().numpy()
+    dist = np.hypot(*(red - blue).T)
+    half = 0.5 * float(np.nanmedian(dist)) if np.isfinite(dist).any() else 1.0
+    need = max(2, int(math.ceil(min_overlap * n)))
+    lags, costs = [], []
+    for lag in range(-max_lag, max_lag + 1):
+        # current dense row j  <->  frame c0 + j  <->  reference frame c0 + j - lag  <->  row c0 + j - lag - r0
+        shift = c0 - lag - r0
+        j0, j1 = max(0, -shift), min(len(C), len(R) - shift)
+        if j1 - j0 < need:
+            continue
+        cs, rs = C[j0:j1], R[j0 + shift:j1 + shift]
+        both = np.isfinite(cs).all(1) & np.isfinite(rs).all(1)
+        if both.sum() < need:
+            continue
+        rot = float(np.median(np.angle(np.exp(1j * (cs[both, 2] - rs[both, 2])))))
+        cr, sr = math.cos(rot), math.sin(rot)
+        sq = []
+        use = [s for s in spans if s <= max(1, len(cs) // 10)] or [min(spans)]
+        for s in use:
+            if s >= len(cs):
+                continue
+            dc = cs[s:] - cs[:-s]
+            dr = rs[s:] - rs[:-s]
+            drx = cr * dr[:, 0] - sr * dr[:, 1]
+            dry = sr * dr[:, 0] + cr * dr[:, 1]
+            dth = np.angle(np.exp(1j * (dc[:, 2] - dr[:, 2])))
+            e = (dc[:, 0] - drx) ** 2 + (dc[:, 1] - dry) ** 2 + (half * dth) ** 2
+            e = e[np.isfinite(e)]
+            if e.size:
+                e = np.sort(e)[: max(1, int(0.8 * e.size))]
+                sq.append(float(e.mean()))
+        if sq:
+            lags.append(lag)
+            costs.append(float(np.sum(sq)))
+    if not lags:
+        raise ValueError(
+            f"reference (frames {int(reference.frame.min())}..{int(reference.frame.max())}) and current run "
+            f"(frames {int(current.frame.min())}..{int(current.frame.max())}) do not overlap by at least {need} "
+            f"frames with the target found at any offset within +-{max_lag}; pass the offset explicitly")
+    lag_a, cost_a = np.asarray(lags), np.asarray(costs)
+    best = int(np.argmin(cost_a))
+    ambiguous = len(cost_a) > 1 and float(np.median(cost_a)) < 2.0 * float(cost_a[best]) + 1e-12
+    if ambiguous:
+        best = int(np.argmin(np.abs(lag_a)))
+    return OffsetEstimate(int(lag_a[best]), bool(ambiguous), lag_a, cost_a)
+
+
+# ----------------------------------------------------------------------------- camera estimate per mode
+
+def _masked_median(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Per-column median of rows where mask is True (lower median)."""
+    return x[mask].median(dim=0).values
+
+
+def estimate_camera(raw: torch.Tensor, valid: torch.Tensor, mode: str,
+                    changes: Sequence[CameraChange] = ()) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The transform to apply per frame, from the per-frame measurements.
+
+    Args:
+        raw: (N, 3) per-frame transforms; valid: (N,) bool.
+        mode: one of :data:`MODES`.
+        changes: detected changes (their ``index`` splits the segments).
+
+    Returns:
+        ``(camera (N, 3), segment (N,) int64)``.
+    """
+    check_choice(mode, "mode", MODES)
+    n = raw.shape[0]
+    if not bool(valid.any()):
+        raise ValueError("the camera transform cannot be measured: no frame has both disks in both runs")
+    if mode == "first-frame":
+        first = int(torch.nonzero(valid)[0])
+        return raw[first].expand(n, 3).clone(), torch.zeros(n, dtype=torch.int64)
+    seg = segment_index(n, changes).to(raw.device)
+    nseg = int(seg.max()) + 1 if n else 1
+    est = []
+    for s in range(nseg):
+        m = (seg == s) & valid
+        est.append(_masked_median(raw, m) if bool(m.any()) else None)
+    # Segments without a measurement borrow the nearest earlier (else later) one.
+    for s in range(nseg):
+        if est[s] is None:
+            near = [k for k in range(nseg) if est[k] is not None]
+            k = max([k for k in near if k < s], default=min(near))
+            est[s] = est[k]
+    cam = torch.stack(est)[seg]
+    if mode == "per-frame":
+        cam = torch.where(valid[:, None], raw, cam)
+    return cam, seg
+
+
+# ----------------------------------------------------------------------------- tracks
+
+def track_from_columns(columns: Mapping[str, Any], *, calibration: Optional[Calibration] = None,
+                       source: str = "") -> Track:
+    """A :class:`~e2h_torch.tracking.Track` from columns (tracks.csv, or simulation truth).
+
+    Needs frame, time_s, x_red, y_red, x_blue, y_blue; found_red/found_blue
+    default to "finite", r_red/r_blue and scores to NaN/1. Positions of
+    disks that are not found become NaN.
+    """
+    need = ("frame", "time_s", "x_red", "y_red", "x_blue", "y_blue")
+    missing = [k for k in need if k not in columns]
+    if missing:
+        raise ValueError(f"{source or 'track'}: missing column(s) {', '.join(missing)}")
+
+    def col(k: str, default: float = math.nan) -> torch.Tensor:
+        v = columns.get(k)
+        if v is None:
+            return torch.full((n,), default, dtype=torch.float64)
+        t = v if isinstance(v, torch.Tensor) else torch.as_tensor(np.asarray(v, dtype=np.float64))
+        return t.detach().to("cpu", torch.float64).reshape(-1)
+
+    n = int(np.asarray(columns["frame"]).reshape(-1).shape[0]) if not isinstance(columns["frame"], torch.Tensor) \
+        else int(columns["frame"].numel())
+    frame_f = col("frame")
+    if not bool(torch.isfinite(frame_f).all()) or not bool((frame_f == frame_f.round()).all()):
+        raise ValueError(f"{source or 'track'}: column 'frame' must hold integers")
+    red = torch.stack([col("x_red"), col("y_red")], 1)
+    blue = torch.stack([col("x_blue"), col("y_blue")], 1)
+    for k in need + ("found_red", "found_blue"):
+        if k in columns and col(k).shape[0] != n:
+            raise ValueError(f"{source or 'track'}: column {k!r} has {col(k).shape[0]} rows, expected {n}")
+    fr = torch.isfinite(red).all(1)
+    fb = torch.isfinite(blue).all(1)
+    if "found_red" in columns:
+        fr = fr & (col("found_red") != 0)
+    if "found_blue" in columns:
+        fb = fb & (col("found_blue") != 0)
+    nan = torch.tensor(math.nan, dtype=torch.float64)
+    red = torch.where(fr[:, None], red, nan)
+    blue = torch.where(fb[:, None], blue, nan)
+    theta = torch.where(fr & fb, _theta(red, blue), nan)
+    return Track(
+        frame=frame_f.to(torch.int64), time_s=col("time_s"), red=red, blue=blue,
+        radius=torch.stack([col("r_red"), col("r_blue")], 1), theta_deg=theta,
+        found=torch.stack([fr, fb], 1), score=torch.stack([col("score_red", 1.0), col("score_blue", 1.0)], 1),
+        calibration=calibration if calibration is not None else Calibration(), source=source)
+
+
+def read_tracks_csv(path: Union[str, os.PathLike], calibration: Optional[Calibration] = None) -> Track:
+    """Read a tracks.csv (as written by ``e2h-torch track``) into a Track.
+
+    The calibration is taken from the mm columns when present (their ratio to
+    the pixel columns), else ``calibration`` (default: the seed camera).
+
+    Raises:
+        FileNotFoundError, ValueError: a missing file, missing columns, values
+        that are not numbers, no rows, or a zero calibration.
+    """
+    from .io import read_csv
+
+    p = Path(path)
+    cols = read_csv(p)
+    missing = [k for k in TRACK_COLUMNS if k not in cols]
+    if missing:
+        raise ValueError(f"{p}: not a tracks.csv: missing column(s) {', '.join(missing)}")
+    if len(cols["frame"]) == 0:
+        raise ValueError(f"{p}: no rows")
+    for k in ("frame", "time_s"):
+        if not np.all(np.isfinite(cols[k])):
+            raise ValueError(f"{p}: column {k!r} must be finite numbers")
+    cal = calibration
+    if "x_red_mm" in cols or "x_blue_mm" in cols:
+        px = np.concatenate([cols[k] for k in ("x_red", "x_blue")])
+        mm = np.concatenate([cols.get(k + "_mm", np.full(len(cols[k]), np.nan)) for k in ("x_red", "x_blue")])
+        ok = np.isfinite(px) & np.isfinite(mm) & (np.abs(px) > 1e-3)
+        if ok.any():
+            um = 1000.0 * float(np.median(mm[ok] / px[ok]))
+            if not um > 0:
+                raise ValueError(f"{p}: the calibration (mm columns over px columns) is {um:g} um per px; "
+                                 "it must be > 0")
+            cal = Calibration(um)
+    return track_from_columns(cols, calibration=cal, source=str(p))
+
+
+# ----------------------------------------------------------------------------- the module
+
+@dataclass
+class PoseResult:
+    """Everything :class:`ReferencePose` computes for one current run (CPU tensors).
+
+    Rows are the current run's frames that have a reference frame (the
+    overlap), in current order.
+
+    Attributes:
+        offset: current frame = reference frame + offset (None: single-frame reference).
+        offset_ambiguous: the offset was estimated but the motion did not pin it down.
+        ref_index, cur_index: (N,) rows of the reference and current tracks.
+        frame, time_s: (N,) current frame numbers and times.
+        raw, raw_valid: (N, 3) per-frame measured camera transforms and (N,) bool.
+        camera: (N, 3) the transform applied (per mode); segment: (N,) int64.
+        changes: detected sudden camera changes (``index`` into the N rows).
+        errors_before, errors_after: (N, 5) reference - current (px, deg),
+            columns :data:`ERROR_NAMES`, NaN where not available.
+        corrected: the whole current track, corrected (frames outside the
+            overlap take the nearest overlapping frame's transform).
+        camera_all: (T_current, 3) the transform applied to every current frame.
+        mode, angle, position, image_size (H, W), calibration, note.
+    """
+
+    offset: Optional[int]
+    offset_ambiguous: bool
+    ref_index: torch.Tensor
+    cur_index: torch.Tensor
+    frame: torch.Tensor
+    time_s: torch.Tensor
+    raw: torch.Tensor
+    raw_valid: torch.Tensor
+    camera: torch.Tensor
+    segment: torch.Tensor
+    changes: List[CameraChange]
+    errors_before: torch.Tensor
+    errors_after: torch.Tensor
+    corrected: Track
+    camera_all: torch.Tensor
+    mode: str
+    angle: bool
+    position: bool
+    image_size: Tuple[int, int]
+    calibration: Calibration
+    reference: Optional[Track] = None
+    current: Optional[Track] = None
+    note: str = ""
+
+    def mean_errors(self, after: bool = True, absolute: bool = False) -> Dict[str, float]:
+        """Mean error per column (px, deg) over the frames where it exists."""
+        e = self.errors_after if after else self.errors_before
+        out = {}
+        for j, k in enumerate(ERROR_NAMES):
+            v = e[:, j][torch.isfinite(e[:, j])]
+            v = v.abs() if absolute else v
+            out[k] = float(v.mean()) if v.numel() else math.nan
+        return out
+
+
+class ReferencePose(nn.Module):
+    """Compare current runs with a reference run (or a reference pose) and undo camera changes.
+
+    The reference track's centres are buffers: ``.to(device)`` moves the
+    per-frame work (errors, rigid fits, corrections) to that device; results
+    come back to the CPU. Computation is in ``dtype`` (float64 by default).
+
+    Args:
+        reference: a :class:`~e2h_torch.tracking.Track` of the reference run;
+            one row = a single reference pose compared with every frame.
+        image_size: (H, W) of the video, for the rotation centre c.
+        mode: one of :data:`MODES`.
+        angle, position: which parts of the correction to apply.
+        offset: current frame = reference frame + offset; None: estimated
+            (:func:`estimate_offset`).
+        max_lag, min_overlap: the offset search (see :func:`estimate_offset`).
+        window, n_sigma, min_step_px, min_step_deg, min_segment: change
+            detection (see :func:`~e2h_torch.changes.detect_changes`).
+    """
+
+    def __init__(self, reference: Track, image_size: Tuple[int, int] = (720, 1280), *, mode: str = "segments",
+                 angle: bool = True, position: bool = True, offset: Optional[int] = None,
+                 max_lag: Optional[int] = None, min_overlap: float = 0.5, window: int = 10, n_sigma: float = 5.0,
+                 min_step_px: float = 0.5, min_step_deg: float = 0.05, min_segment: int = 3,
+                 dtype: torch.dtype = torch.float64) -> None:
+        super().__init__()
+        if not isinstance(reference, Track):
+            raise TypeError(f"reference must be a Track, got {type(reference).__name__}")
+        if len(reference) == 0:
+            raise ValueError("reference track has no frames")
+        if not bool(reference.found.all(1).any()):
+            raise ValueError(f"the target is never found (both disks) in the reference {reference.source or 'track'}")
+        h, w = (int(v) for v in image_size)
+        self.image_size = (h, w)
+        image_center(h, w)
+        self.mode = check_choice(mode, "mode", MODES)
+        self.angle, self.position = bool(angle), bool(position)
+        if offset is not None:
+            check_number(offset, "offset", integer=True)
+        self.offset = offset
+        self.max_lag, self.min_overlap = max_lag, min_overlap
+        check_number(min_step_px, "min_step_px", minimum=0.0)
+        check_number(min_step_deg, "min_step_deg", minimum=0.0)
+        self.detector = dict(window=window, n_sigma=n_sigma, min_step=(min_step_deg, min_step_px, min_step_px),
+                             min_segment=min_segment)
+        self.reference = reference
+        self.dtype = dtype
+        self.register_buffer("ref_red", reference.red.to(dtype), persistent=False)
+        self.register_buffer("ref_blue", reference.blue.to(dtype), persistent=False)
+
+    @classmethod
+    def from_config(cls, reference: Track, config: Mapping[str, Any], image_size: Optional[Tuple[int, int]] = None,
+                    **overrides: Any) -> "ReferencePose":
+        """Build from a config dict's ``pose`` section (:func:`~e2h_torch.config.load_config`)."""
+        p = config["pose"]
+        ch = p["changes"]
+        kw: Dict[str, Any] = dict(mode=p["mode"], angle=p["angle"], position=p["position"], offset=p["offset"],
+                                  max_lag=p["max_lag"], min_overlap=p["min_overlap"], window=ch["window"],
+                                  n_sigma=ch["n_sigma"], min_step_px=ch["min_step_px"],
+                                  min_step_deg=ch["min_step_deg"], min_segment=ch["min_segment"])
+        kw.update(overrides)
+        size = image_size if image_size is not None else (p["height"], p["width"])
+        return cls(reference, size, **kw)
+
+    @property
+    def center(self) -> torch.Tensor:
+        h, w = self.image_size
+        return image_center(h, w, dtype=self.dtype, device=self.ref_red.device)
+
+    def forward(self, current: Track, offset: Optional[int] = None) -> PoseResult:
+        """Errors, camera transforms, changes and the corrected track of ``current``."""
+        if not isinstance(current, Track):
+            raise TypeError(f"current must be a Track, got {type(current).__name__}")
+        if len(current) == 0:
+            raise ValueError("current track has no frames")
+        ref = self.reference
+        dev, dt = self.ref_red.device, self.dtype
+        offset = self.offset if offset is None else offset
+        ambiguous = False
+        if len(ref) == 1:
+            off = None
+            i_cur = torch.arange(len(current))
+            i_ref = torch.zeros(len(current), dtype=torch.int64)
+            note = f"single reference pose (frame {int(ref.frame[0])}) compared with all {len(current)} frames"
+        else:
+            if offset is None:
+                est = estimate_offset(ref, current, max_lag=self.max_lag, min_overlap=self.min_overlap)
+                off, ambiguous = est.offset, est.ambiguous
+            else:
+                off = int(offset)
+            i_ref, i_cur = align_indices(ref.frame, current.frame, off)
+            if i_cur.numel() == 0:
+                raise ValueError(
+                    f"reference (frames {int(ref.frame.min())}..{int(ref.frame.max())}) and current run "
+                    f"(frames {int(current.frame.min())}..{int(current.frame.max())}) do not overlap at offset {off}")
+            note = (f"compared over {i_cur.numel()} overlapping frames (current frames {int(current.frame[i_cur].min())}"
+                    f"..{int(current.frame[i_cur].max())}, reference frames {int(ref.frame[i_ref].min())}.."
+                    f"{int(ref.frame[i_ref].max())}, offset {off}{', ambiguous: the target hardly moves' if ambiguous else ''})")
+        rr, rb = self.ref_red[i_ref.to(dev)], self.ref_blue[i_ref.to(dev)]
+        cr, cb = current.red.to(dev, dt)[i_cur.to(dev)], current.blue.to(dev, dt)[i_cur.to(dev)]
+        c = self.center
+        raw, valid = rigid_from_pairs(rr, rb, cr, cb, c)
+        if not bool(valid.any()):
+            raise ValueError("the target is never found with both disks in both runs over the overlapping frames")
+        frames = current.frame[i_cur]
+        times = current.time_s[i_cur]
+        changes = detect_changes(raw, valid, frame=frames, time_s=times, mm_per_px=current.calibration.mm_per_px,
+                                 **self.detector)
+        cam, seg = estimate_camera(raw, valid, self.mode, changes)
+        ar, ab = correct_points(cr, cb, cam, c, angle=self.angle, position=self.position)
+        eb, vb = pose_errors(rr, rb, cr, cb)
+        ea, va = pose_errors(rr, rb, ar, ab)
+        nan = torch.tensor(math.nan, dtype=dt, device=dev)
+        eb, ea = torch.where(vb, eb, nan), torch.where(va, ea, nan)
+        # The whole current run: nearest overlapping frame's transform outside the overlap.
+        t_all = len(current)
+        pos = torch.searchsorted(i_cur.contiguous(), torch.arange(t_all)).clamp(max=len(i_cur) - 1)
+        prev = (pos - 1).clamp(min=0)
+        d_here = (i_cur[pos] - torch.arange(t_all)).abs()
+        d_prev = (i_cur[prev] - torch.arange(t_all)).abs()
+        near = torch.where(d_prev < d_here, prev, pos)
+        cam_all = cam[near.to(dev)]
+        fr_all, fb_all = correct_points(current.red.to(dev, dt), current.blue.to(dev, dt), cam_all, c,
+                                        angle=self.angle, position=self.position)
+        cpu = lambda t: t.detach().to("cpu", torch.float64)  # noqa: E731
+        fr_all, fb_all = cpu(fr_all), cpu(fb_all)
+        found = current.found.clone()
+        corrected = replace(current, red=fr_all, blue=fb_all,
+                            theta_deg=torch.where(found.all(1), _theta(fr_all, fb_all), torch.tensor(math.nan,
+                                                  dtype=torch.float64)),
+                            found=found, source=f"{current.source} (corrected, {self.mode})")
+        raw_out = torch.where(valid[:, None], raw, nan)
+        return PoseResult(
+            offset=off, offset_ambiguous=ambiguous, ref_index=i_ref, cur_index=i_cur, frame=frames, time_s=times,
+            raw=cpu(raw_out), raw_valid=valid.cpu(), camera=cpu(cam), segment=seg.cpu(), changes=changes,
+            errors_before=cpu(eb), errors_after=cpu(ea), corrected=corrected, camera_all=cpu(cam_all),
+            mode=self.mode, angle=self.angle, position=self.position, image_size=self.image_size,
+            calibration=current.calibration, reference=ref, current=current, note=note)

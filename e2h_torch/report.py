@@ -1,0 +1,392 @@
+"""Reports of a correction: the seed's BC/AC error tables (CSV, Markdown), camera tables, PNG plots.
+
+Plots use matplotlib's Agg canvas directly (no pyplot, no global backend
+switch), so they work headless and leave a user's matplotlib state alone.
+
+:func:`run_correction` is the whole ``e2h-torch correct`` pipeline as a
+function (inputs: tracks, tracks.csv files or videos), writing every file of
+a report into a folder all at once: it is written into a temporary folder
+beside it and moved in only when complete.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+
+from .changes import CameraChange, changes_columns
+from .io import write_csv
+from .pose import ERROR_NAMES, PoseResult, ReferencePose, read_tracks_csv
+from .tracking import Track
+
+__all__ = ["ERROR_LABELS", "error_table", "markdown_table", "write_table", "camera_columns", "changes_markdown",
+           "plot_result", "write_report", "CorrectionReport", "load_track", "run_correction"]
+
+#: Table labels of :data:`~e2h_torch.pose.ERROR_NAMES` (the seed's Xr, Yr, Xb, Yb in mm, angle in degrees).
+ERROR_LABELS = ("Xr_mm", "Yr_mm", "Xb_mm", "Yb_mm", "theta_deg")
+STATISTICS = ("mean", "mean_abs")
+
+
+def _stat(v: torch.Tensor, statistic: str) -> float:
+    v = v[torch.isfinite(v)]
+    if v.numel() == 0:
+        return math.nan
+    return float(v.abs().mean() if statistic == "mean_abs" else v.mean())
+
+
+def error_table(results: Union[PoseResult, Sequence[Tuple[str, PoseResult]]],
+                statistics: Sequence[str] = STATISTICS) -> Dict[str, list]:
+    """The seed's table: mean errors (reference - current) before (BC) and after (AC) correction.
+
+    Args:
+        results: one result, or ``(run name, result)`` pairs (one block of rows each).
+        statistics: ``mean`` (the seed's signed mean) and/or ``mean_abs``.
+
+    Returns:
+        Columns ``run, stage, statistic, Xr_mm, Yr_mm, Xb_mm, Yb_mm, theta_deg, frames``.
+    """
+    if isinstance(results, PoseResult):
+        results = [(results.current.source if results.current is not None else "current", results)]
+    cols: Dict[str, list] = {k: [] for k in ("run", "stage", "statistic") + ERROR_LABELS + ("frames",)}
+    for name, r in results:
+        mm = r.calibration.mm_per_px
+        for stage, e in (("BC", r.errors_before), ("AC", r.errors_after)):
+            for st in statistics:
+                cols["run"].append(name)
+                cols["stage"].append(stage)
+                cols["statistic"].append(st)
+                for j, lab in enumerate(ERROR_LABELS):
+                    v = _stat(e[:, j], st)
+                    cols[lab].append(v if j == 4 else v * mm)
+                cols["frames"].append(int(torch.isfinite(e[:, 4]).sum()))
+    return cols
+
+
+def _fmt(v: Any, digits: int) -> str:
+    if isinstance(v, (bool, np.bool_)):
+        return "yes" if v else "no"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return "nan" if math.isnan(v) else f"{v:.{digits}f}"
+    return str(v)
+
+
+def markdown_table(columns: Mapping[str, Sequence[Any]], digits: int = 4) -> str:
+    """A GitHub Markdown table of equal-length columns (floats with ``digits`` decimals)."""
+    names = list(columns)
+    n = len(next(iter(columns.values()))) if names else 0
+    rows = [[_fmt(columns[k][i], digits) for k in names] for i in range(n)]
+    head = "| " + " | ".join(names) + " |"
+    rule = "|" + "|".join("---" if i < 3 and isinstance(columns[k][0] if n else "", str) else "---:"
+                          for i, k in enumerate(names)) + "|"
+    return "\n".join([head, rule] + ["| " + " | ".join(r) + " |" for r in rows]) + "\n"
+
+
+def write_table(path: Union[str, os.PathLike], columns: Mapping[str, Sequence[Any]], digits: int = 6) -> Path:
+    """Write a table with text and number columns as CSV, atomically."""
+    p = Path(path)
+    names = list(columns)
+    n = len(next(iter(columns.values()))) if names else 0
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(names)
+    for i in range(n):
+        w.writerow([_fmt(columns[k][i], digits) if not isinstance(columns[k][i], str) else columns[k][i]
+                    for k in names])
+    _write_text(p, buf.getvalue())
+    return p
+
+
+def _write_text(p: Path, text: str) -> None:
+    tmp = p.with_name(f".{p.name}.part")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, p)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def camera_columns(result: PoseResult) -> Dict[str, torch.Tensor]:
+    """camera.csv: per overlapping frame, the measured transform (NaN where it cannot be) and the applied one."""
+    raw, cam = result.raw, result.camera
+    return {
+        "frame": result.frame, "dx_px": raw[:, 1], "dy_px": raw[:, 2], "dtheta_deg": raw[:, 0],
+        "applied_dx_px": cam[:, 1], "applied_dy_px": cam[:, 2], "applied_dtheta_deg": cam[:, 0],
+        "segment": result.segment, "time_s": result.time_s,
+    }
+
+
+def changes_markdown(changes: Sequence[CameraChange]) -> str:
+    """The detected changes as a Markdown table (or a line saying there are none)."""
+    if not changes:
+        return "No sudden camera change detected.\n"
+    cols = changes_columns(changes)
+    return markdown_table({k: list(v) for k, v in cols.items()}, digits=4)
+
+
+# ----------------------------------------------------------------------------- plots
+
+def _figure(nrows: int, ncols: int = 1, height: float = 2.4):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8.0, height * nrows), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, ncols, squeeze=False)
+    return fig, axes
+
+
+def _save(fig, path: Path) -> Path:
+    tmp = path.with_name(f".{path.name}.part")
+    try:
+        with open(tmp, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=100)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _mark_changes(ax, result: PoseResult) -> None:
+    for c in result.changes:
+        t = c.time_s if math.isfinite(c.time_s) else float(c.frame)
+        ax.axvline(t, color="k", lw=0.8, ls=":")
+
+
+def plot_result(result: PoseResult, out_dir: Union[str, os.PathLike], prefix: str = "") -> List[Path]:
+    """Write position.png, orientation.png, position_error.png, angular_error.png (BC and AC).
+
+    Times on the x axes are the current run's (frame numbers where unknown);
+    dotted vertical lines mark detected camera changes.
+    """
+    if result.reference is None or result.current is None:
+        raise ValueError("the result does not carry its tracks; plots need them")
+    out = Path(out_dir)
+    t = result.time_s.numpy()
+    if not np.all(np.isfinite(t)):
+        t = result.frame.numpy().astype(np.float64)
+    mm = result.calibration.mm_per_px
+    ref, cur, cor = result.reference, result.current, result.corrected
+    ir, ic = result.ref_index, result.cur_index
+    series = {
+        "reference": (ref.red[ir], ref.blue[ir]),
+        "BC (current)": (cur.red[ic], cur.blue[ic]),
+        "AC (corrected)": (cor.red[ic], cor.blue[ic]),
+    }
+    style = {"reference": dict(color="0.3", lw=2.0), "BC (current)": dict(color="tab:red", lw=1.0),
+             "AC (corrected)": dict(color="tab:blue", lw=1.0, ls="--")}
+    paths = []
+
+    fig, ax = _figure(4)
+    for j, (lab, disk, xy) in enumerate((("Xr", 0, 0), ("Yr", 0, 1), ("Xb", 1, 0), ("Yb", 1, 1))):
+        a = ax[j, 0]
+        for name, pts in series.items():
+            a.plot(t, pts[disk][:, xy].numpy() * mm, label=name, **style[name])
+        _mark_changes(a, result)
+        a.set_ylabel(f"{lab} (mm)")
+    ax[0, 0].legend(fontsize=8, loc="best")
+    ax[-1, 0].set_xlabel("time (s)")
+    fig.suptitle(f"Position {result.mode}")
+    paths.append(_save(fig, out / f"{prefix}position.png"))
+
+    fig, ax = _figure(1, height=3.2)
+    for name, (r, b) in series.items():
+        th = torch.rad2deg(torch.atan2(r[:, 1] - b[:, 1], r[:, 0] - b[:, 0]))
+        ax[0, 0].plot(t, th.numpy(), label=name, **style[name])
+    _mark_changes(ax[0, 0], result)
+    ax[0, 0].set_ylabel("theta (deg)")
+    ax[0, 0].set_xlabel("time (s)")
+    ax[0, 0].legend(fontsize=8)
+    fig.suptitle("Orientation")
+    paths.append(_save(fig, out / f"{prefix}orientation.png"))
+
+    fig, ax = _figure(2)
+    for row, (stage, e) in enumerate((("BC", result.errors_before), ("AC", result.errors_after))):
+        for j, lab in enumerate(ERROR_LABELS[:4]):
+            ax[row, 0].plot(t, e[:, j].numpy() * mm, lw=1.0, label=lab.replace("_mm", ""))
+        _mark_changes(ax[row, 0], result)
+        ax[row, 0].set_ylabel(f"{stage} error (mm)")
+        ax[row, 0].legend(fontsize=8, ncol=4)
+    ax[-1, 0].set_xlabel("time (s)")
+    fig.suptitle("Positioning error (reference - current)")
+    paths.append(_save(fig, out / f"{prefix}position_error.png"))
+
+    fig, ax = _figure(2)
+    for row, (stage, e) in enumerate((("BC", result.errors_before), ("AC", result.errors_after))):
+        ax[row, 0].plot(t, e[:, 4].numpy(), lw=1.0, color="tab:purple")
+        _mark_changes(ax[row, 0], result)
+        ax[row, 0].set_ylabel(f"{stage} error (deg)")
+    ax[-1, 0].set_xlabel("time (s)")
+    fig.suptitle("Angular error (reference - current)")
+    paths.append(_save(fig, out / f"{prefix}angular_error.png"))
+    return paths
+
+
+# ----------------------------------------------------------------------------- the whole report
+
+def _errors_markdown(table: Mapping[str, list], result: PoseResult, title: str) -> str:
+    lines = [f"# {title}", "", f"Mode `{result.mode}`, angle correction {'on' if result.angle else 'off'}, "
+             f"position correction {'on' if result.position else 'off'}; {result.note}.", "",
+             "Errors are reference - current: positions in mm, angle in degrees; BC before and AC after "
+             "correction; `mean` is the seed's signed mean, `mean_abs` the mean absolute error.", "",
+             markdown_table(table), "", "## Camera changes", "", changes_markdown(result.changes)]
+    return "\n".join(lines)
+
+
+def write_report(result: PoseResult, out_dir: Union[str, os.PathLike], *, name: Optional[str] = None,
+                 plots: bool = True) -> List[Path]:
+    """Write corrected_tracks.csv, camera.csv, camera_changes.csv, errors.csv, errors.md and the plots.
+
+    Files go into a temporary folder beside ``out_dir`` first and are moved
+    in when all are written: an error leaves ``out_dir`` as it was.
+
+    Returns:
+        The paths written.
+    """
+    out = Path(out_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    run = name or (Path(result.current.source).stem if result.current is not None and result.current.source
+                   else "current")
+    table = error_table([(run, result)])
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        result.corrected.to_csv(tmp / "corrected_tracks.csv")
+        write_csv(tmp / "camera.csv", camera_columns(result))
+        write_csv(tmp / "camera_changes.csv", changes_columns(result.changes))
+        write_table(tmp / "errors.csv", table)
+        _write_text(tmp / "errors.md", _errors_markdown(table, result, f"Errors of {run}"))
+        if plots:
+            plot_result(result, tmp)
+        names = sorted(p.name for p in tmp.iterdir() if not p.name.startswith("."))
+        if not out.exists():
+            os.rename(tmp, out)
+        else:
+            if not out.is_dir():
+                raise NotADirectoryError(f"--out {out} exists and is not a folder")
+            for n in names:
+                os.replace(tmp / n, out / n)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return [out / n for n in names]
+
+
+@dataclass
+class CorrectionReport:
+    """What :func:`run_correction` computed and wrote.
+
+    Attributes:
+        result: the :class:`~e2h_torch.pose.PoseResult`.
+        errors: the BC/AC table (columns, see :func:`error_table`).
+        markdown: that table as Markdown.
+        files: the files written.
+        image_size: (H, W) used for the rotation centre, and where it came from.
+    """
+
+    result: PoseResult
+    errors: Dict[str, list]
+    markdown: str
+    files: List[Path] = field(default_factory=list)
+    image_size: Tuple[int, int] = (0, 0)
+    image_size_from: str = ""
+
+    @property
+    def changes(self) -> List[CameraChange]:
+        return self.result.changes
+
+
+def _is_csv(src: Union[str, os.PathLike]) -> bool:
+    return Path(src).suffix.lower() == ".csv"
+
+
+def load_track(src: Union[Track, str, os.PathLike], config: Mapping[str, Any],
+               device: Union[str, torch.device] = "cpu") -> Tuple[Track, Optional[Tuple[int, int]]]:
+    """A track from a Track, a tracks.csv or a video (tracked here); and (H, W) when a video tells it."""
+    from .calibration import Calibration
+
+    if isinstance(src, Track):
+        return src, None
+    p = Path(src)
+    if not p.exists():
+        raise FileNotFoundError(f"input not found: {p}")
+    if _is_csv(p):
+        return read_tracks_csv(p, Calibration(config["calibration"]["um_per_px"])), None
+    from .io import VideoError, probe_video
+    from .tracking import track_video
+
+    try:
+        info = probe_video(p, backend=config["video"]["backend"])
+        track = track_video(p, config=config, device=device, progress=False)
+    except VideoError as exc:
+        raise ValueError(str(exc)) from None
+    if track.error:
+        raise ValueError(f"{p}: {track.error}")
+    return track, (info.height, info.width)
+
+
+def run_correction(
+    current: Union[Track, str, os.PathLike],
+    reference: Union[Track, str, os.PathLike],
+    out_dir: Optional[Union[str, os.PathLike]],
+    *,
+    mode: Optional[str] = None,
+    angle: Optional[bool] = None,
+    position: Optional[bool] = None,
+    offset: Optional[int] = None,
+    image_size: Optional[Tuple[int, int]] = None,
+    config: Optional[Mapping[str, Any]] = None,
+    device: Union[str, torch.device] = "cpu",
+    plots: bool = True,
+    name: Optional[str] = None,
+) -> CorrectionReport:
+    """Compare a current run with a reference run, correct it and write the report.
+
+    Args:
+        current, reference: :class:`~e2h_torch.tracking.Track` objects,
+            tracks.csv files or videos (videos are tracked with ``config``).
+        out_dir: the report folder (None: write nothing).
+        mode, angle, position, offset: override the config's ``pose`` values.
+        image_size: (H, W) for the rotation centre; default: from a video
+            input (the current one first), else the config's pose.height/width.
+        config: a config dict (default :func:`~e2h_torch.config.load_config`).
+        device: where tracking and the per-frame maths run.
+        plots: write the PNG plots.
+        name: the run's name in the tables (default: the current file's stem).
+
+    Returns:
+        :class:`CorrectionReport`. Raises ``ValueError`` (with a one-line
+        message) for inputs that cannot be compared; nothing is written then.
+    """
+    from .config import load_config
+
+    cfg = dict(config) if config is not None else load_config()
+    cur, cur_size = load_track(current, cfg, device)
+    ref, ref_size = load_track(reference, cfg, device)
+    if image_size is not None:
+        size, where = (int(image_size[0]), int(image_size[1])), "given"
+    elif cur_size is not None:
+        size, where = cur_size, "current video"
+    elif ref_size is not None:
+        size, where = ref_size, "reference video"
+    else:
+        size, where = (int(cfg["pose"]["height"]), int(cfg["pose"]["width"])), "config pose.height/width"
+    over = {k: v for k, v in (("mode", mode), ("angle", angle), ("position", position), ("offset", offset))
+            if v is not None}
+    pose = ReferencePose.from_config(ref, cfg, image_size=size, **over).to(device)
+    result = pose(cur)
+    run = name or (Path(cur.source).stem if cur.source else "current")
+    table = error_table([(run, result)])
+    files = write_report(result, out_dir, name=run, plots=plots) if out_dir is not None else []
+    return CorrectionReport(result, table, markdown_table(table), files, size, where)
