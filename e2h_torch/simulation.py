@@ -366,3 +366,35 @@ def iteration_configs(base: RunConfig, iterations: int, *, offset_deg: float = 0
 def config_dict(cfg: RunConfig) -> Dict[str, object]:
     """The config as a plain dict (for YAML / JSON next to a generated video)."""
     return asdict(cfg)
+
+
+def write_run(cfg: RunConfig, out, name: str, *, codec: str = "libx264", crf: int = 18) -> "Path":
+    """Render a run and write ``NAME.mp4`` (``.mkv`` for ffv1), ``NAME.truth.csv`` and ``NAME.yaml`` into ``out``.
+
+    Returns:
+        The video's path.
+    """
+    from pathlib import Path
+
+    import yaml
+
+    from .io import write_csv, write_video
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    video = out / (name + (".mkv" if codec == "ffv1" else ".mp4"))
+    truth: Dict[str, List[torch.Tensor]] = {k: [] for k in TRUTH_COLUMNS}
+
+    def chunks() -> Iterator[torch.Tensor]:
+        for frames, rows in render_run(cfg):
+            for k in TRUTH_COLUMNS:
+                truth[k].append(rows[k])
+            yield frames
+
+    write_video(video, chunks(), fps=cfg.fps, codec=codec, crf=crf)
+    write_csv(out / f"{name}.truth.csv", {k: torch.cat(v) for k, v in truth.items()})
+    text = yaml.safe_dump({**config_dict(cfg), "codec": codec, "crf": crf})
+    tmp = out / f".{name}.yaml.part"
+    tmp.write_text(text)
+    tmp.replace(out / f"{name}.yaml")
+    return video

@@ -34,12 +34,31 @@ def run_video(tmp_path_factory):
     return video, {k: torch.cat(v) for k, v in truth.items()}, d / "small.yaml"
 
 
-def test_demo_writes_pngs(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path)]) == 0
-    for name in ("demo.png", "demo_input.png", "demo_filtered.png", "demo_edges.png"):
-        assert (tmp_path / name).stat().st_size > 1000
-    out = capsys.readouterr().out
-    assert "edge pixels" in out
+def test_demo_quick_tracks_corrects_and_finds_the_bump(tmp_path, capsys):
+    from e2h_torch.demo import run_demo
+
+    lines = []
+    summary = run_demo(tmp_path, quick=True, echo=lines.append)
+    assert (tmp_path / "stages.png").stat().st_size > 1000
+    for program, s in summary.items():
+        changes = s["changes"]
+        assert len(changes[1]) == 0, f"{program}: false alarm in a run without a bump"
+        assert len(changes[2]) == 1 and abs(changes[2][0].frame - s["bump_frame"]) <= 1, program
+        t = s["table"]
+        for i, (stage, stat) in enumerate(zip(t["stage"], t["statistic"])):
+            if stage == "AC" and stat == "mean":
+                assert all(abs(t[k][i]) < 0.02 for k in ("Xr_mm", "Yr_mm", "Xb_mm", "Yb_mm")), program
+                # Half resolution: the red-blue baseline is 71 px, not 142, so angle noise doubles.
+                assert abs(t["theta_deg"][i]) < 0.02, program
+        for k in (1, 2):
+            assert (tmp_path / program / f"run{k}_correction" / "errors.md").is_file()
+    text = "\n".join(lines)
+    assert "| run1 | BC | mean |" in text and "camera changes found in run2" in text
+
+
+def test_demo_cli_help():
+    res = subprocess.run([sys.executable, "-m", "e2h_torch.cli", "demo", "--help"], capture_output=True, text=True)
+    assert res.returncode == 0 and "--quick" in res.stdout
 
 
 def test_track_writes_csv_with_accurate_positions(run_video, tmp_path, capsys):

@@ -16,34 +16,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 from pathlib import Path
 from typing import List, Optional
 
-import yaml
-
-from e2h_torch.io import write_csv, write_video
-from e2h_torch.simulation import PROGRAMS, TRUTH_COLUMNS, RunConfig, config_dict, iteration_configs, render_run
-
-
-def write_run(cfg: RunConfig, out: Path, name: str, *, codec: str = "libx264", crf: int = 18) -> Path:
-    """Render one run and write its video, truth CSV and YAML config. Returns the video path."""
-    out.mkdir(parents=True, exist_ok=True)
-    video = out / (name + (".mkv" if codec == "ffv1" else ".mp4"))
-    truth = {k: [] for k in TRUTH_COLUMNS}
-
-    def chunks():
-        for frames, rows in render_run(cfg):
-            for k in TRUTH_COLUMNS:
-                truth[k].append(rows[k])
-            yield frames
-
-    write_video(video, chunks(), fps=cfg.fps, codec=codec, crf=crf)
-    import torch
-
-    write_csv(out / f"{name}.truth.csv", {k: torch.cat(v) for k, v in truth.items()})
-    (out / f"{name}.yaml").write_text(yaml.safe_dump({**config_dict(cfg), "codec": codec, "crf": crf}))
-    return video
+from e2h_torch.simulation import PROGRAMS, RunConfig, iteration_configs, write_run
 
 
 def parse_size(text: str):
