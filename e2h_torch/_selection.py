@@ -9,7 +9,6 @@ through ``torch.minimum``/``torch.maximum``, and ``torch.compile``-friendly).
 """
 from __future__ import annotations
 
-from functools import lru_cache
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
@@ -86,7 +85,9 @@ _MEDIAN_NETWORKS: Dict[int, Tuple[Tuple[int, int], ...]] = {
 }
 
 
-@lru_cache(maxsize=None)
+_PROGRAM_CACHE: Dict[int, Tuple[Program, int]] = {}
+
+
 def median_program(n: int) -> Tuple[Program, int]:
     """Shortest min/max program we know for the median of ``n`` (odd) values.
 
@@ -97,15 +98,20 @@ def median_program(n: int) -> Tuple[Program, int]:
     Returns:
         ``(program, output_index)``.
     """
-    if n < 1 or n % 2 == 0:
-        raise ValueError(f"n must be an odd positive integer, got {n}")
-    candidates = [_prune(n, _batcher_pairs(n), n // 2)]
-    if n in _MEDIAN_NETWORKS:
-        candidates.append(_prune(n, _MEDIAN_NETWORKS[n], n // 2))
-    return min(candidates, key=lambda c: len(c[0]))
+    # A plain dict cache (not functools.lru_cache) so torch.compile can trace callers.
+    if n not in _PROGRAM_CACHE:
+        if n < 1 or n % 2 == 0:
+            raise ValueError(f"n must be an odd positive integer, got {n}")
+        candidates = [_prune(n, _batcher_pairs(n), n // 2)]
+        if n in _MEDIAN_NETWORKS:
+            candidates.append(_prune(n, _MEDIAN_NETWORKS[n], n // 2))
+        _PROGRAM_CACHE[n] = min(candidates, key=lambda c: len(c[0]))
+    return _PROGRAM_CACHE[n]
 
 
-@lru_cache(maxsize=None)
+_ALLOC_CACHE: Dict[Tuple[Program, int, int], Tuple[Tuple[Tuple[bool, int, int, int], ...], int, int]] = {}
+
+
 def _allocate(program: Program, output: int, n: int) -> Tuple[Tuple[Tuple[bool, int, int, int], ...], int, int]:
     """Register allocation of a program onto reusable buffers.
 
@@ -113,6 +119,13 @@ def _allocate(program: Program, output: int, n: int) -> Tuple[Tuple[Tuple[bool, 
     ``(is_min, a, b, dst)`` where ``a``/``b`` < n name inputs and
     ``n + s`` names buffer slot ``s``; ``dst`` is a slot.
     """
+    key = (program, output, n)
+    if key not in _ALLOC_CACHE:
+        _ALLOC_CACHE[key] = _allocate_uncached(program, output, n)
+    return _ALLOC_CACHE[key]
+
+
+def _allocate_uncached(program: Program, output: int, n: int) -> Tuple[Tuple[Tuple[bool, int, int, int], ...], int, int]:
     last_use: Dict[int, int] = {}
     for step, (_, a, b) in enumerate(program):
         last_use[a] = step
