@@ -90,7 +90,15 @@ def _run(candidates: torch.Tensor, strong: torch.Tensor, backend: str = "auto") 
 
 
 def _hysteresis_opencv(candidates: torch.Tensor, strong: torch.Tensor) -> torch.Tensor:
-    """OpenCV backend; ``candidates`` must contain ``strong``. CPU only."""
+    """OpenCV backend; ``candidates`` must contain ``strong``. CPU only.
+
+    Labels are 16-bit when they fit (fewer than 65535 candidates); the labels
+    that hold a seed are gathered by boolean indexing (few seeds) or from a
+    masked copy of the labels (many seeds), and the look-up of "has a seed"
+    per label is ``cv2.LUT`` (8-bit, vectorised) when there are at most 256
+    labels, else ``np.take``: these steps, not the labelling, were most of
+    the time.
+    """
     import cv2  # local import: the torch backend must not need OpenCV
     import numpy as np
 
@@ -102,11 +110,19 @@ def _hysteresis_opencv(candidates: torch.Tensor, strong: torch.Tensor) -> torch.
         seeds_i = seeds[i, 0]
         if not seeds_i.any():
             continue
-        n, labels = cv2.connectedComponents(cand[i, 0], connectivity=8, ltype=cv2.CV_32S)
-        lut = np.zeros(n, dtype=np.uint8)
-        lut[labels[seeds_i]] = 1
+        ltype = cv2.CV_16U if cv2.countNonZero(cand[i, 0]) < 65535 else cv2.CV_32S
+        n, labels = cv2.connectedComponents(cand[i, 0], connectivity=8, ltype=ltype)
+        lut = np.zeros(max(n, 256), dtype=np.uint8)
+        seeds_u8 = seeds_i.view(np.uint8)
+        if cv2.countNonZero(seeds_u8) * 8 < seeds_u8.size:
+            lut[labels[seeds_i]] = 1  # boolean indexing: fast for few seeds
+        else:  # many seeds: the labels under the seeds (0 elsewhere), all set at once
+            lut[cv2.bitwise_and(labels, labels, mask=seeds_u8).reshape(-1)] = 1
         lut[0] = 0  # background
-        np.take(lut, labels, out=out_np[i, 0])
+        if n <= 256:
+            cv2.LUT(labels.astype(np.uint8), lut, dst=out_np[i, 0])
+        else:
+            np.take(lut, labels, out=out_np[i, 0], mode="clip")
     return out
 
 

@@ -9,7 +9,12 @@ Pipeline of :func:`canny` / :func:`edge_features`: grey conversion, Gaussian
 smoothing, Sobel gradients, non-maximum suppression (NMS), two thresholds and
 :func:`hysteresis`. Every step is built from slicing and elementwise ops (no
 convolutions), so one implementation serves the differentiable path and the
-fast path, on any device.
+fast path, on any device. On CPU, inference runs the same operations strip by
+strip into reused, cache-sized buffers (masks as 0 / 1 floats, whose
+comparisons and ``lerp`` selections are vectorised); with autograd recording,
+blur and Sobel run on the whole image and only masks and magnitude values come
+from the strips. Both give bit-identical outputs, equal to those of the former
+whole-image implementation.
 """
 from __future__ import annotations
 
@@ -124,19 +129,31 @@ def gaussian_blur(input: torch.Tensor, sigma: float, truncate: float = 3.0) -> t
 
 
 class _Scratch:
-    """Buffers reused from strip to strip, by name (each grows to the largest shape asked)."""
+    """Buffers reused from strip to strip, by name (each grows to the largest shape asked).
+
+    ``get`` returns the same view object for the same name and shape, so that
+    the strips of one call (which mostly share their shapes) do not pay for
+    slicing and viewing again: on CPU that overhead is comparable to the
+    arithmetic of a strip.
+    """
 
     def __init__(self, dtype: torch.dtype, device: torch.device) -> None:
         self.dtype, self.device = dtype, device
         self._flat: Dict[str, torch.Tensor] = {}
+        self._views: Dict[Tuple[str, Tuple[int, ...]], torch.Tensor] = {}
 
     def get(self, name: str, *shape: int, zero: bool = False) -> torch.Tensor:
+        view = self._views.get((name, shape))
+        if view is not None:
+            return view
         n = math.prod(shape)
         flat = self._flat.get(name)
         if flat is None or flat.numel() < n:
             flat = (torch.zeros if zero else torch.empty)(n, dtype=self.dtype, device=self.device)
             self._flat[name] = flat
-        return flat[:n].view(shape)
+            self._views = {k: v for k, v in self._views.items() if k[0] != name}
+        view = self._views[(name, shape)] = flat[:n].view(shape)
+        return view
 
 
 def _buf(scratch: Optional[_Scratch], name: str, *shape: int) -> Optional[torch.Tensor]:
@@ -201,7 +218,7 @@ def _nms_padded(p: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor, scratch: _S
     comparisons that write floats, and selection by ``lerp`` (exact for
     weights 0 and 1), are vectorised on CPU where float -> bool comparisons
     are not, and the mask multiplies the magnitude without a conversion.
-    Scratch buffers: A, B, C, D, E, G, H (``gx``, ``gy`` may be D, E; ``p``
+    Scratch buffers: A, B, C, D, E, G, H, I (``gx``, ``gy`` may be D, E; ``p``
     must be none of them; ``out`` may be E).
     """
     n, s, w = gx.shape
@@ -214,17 +231,16 @@ def _nms_padded(p: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor, scratch: _S
     vertical = torch.gt(steep, _dtype_constant(_TAN_67_5, steep.dtype), out=steep)
     # For 0 / 1 masks, a > b is a & ~b: "> the previous neighbour and not < the next one".
     g = torch.gt(p[:, 1:-1, 1:], p[:, 1:-1, :-1], out=get("D", n, s, w + 1))  # m[y, x] > m[y, x-1]
-    keep_h = torch.gt(g[..., :, :-1], g[..., :, 1:], out=get("E", n, s, w))
+    keep_h = torch.gt(g[..., :, :-1], g[..., :, 1:], out=get("I", n, s, w))
     g = torch.gt(p[:, 1:, 1:-1], p[:, :-1, 1:-1], out=get("D", n, s + 1, w))  # m[y, x] > m[y-1, x]
     keep_v = torch.gt(g[..., :-1, :], g[..., 1:, :], out=get("G", n, s, w))
-    keep_axis = torch.lerp(keep_v, keep_h, horizontal, out=keep_v)
     g = torch.gt(p[:, 1:, 1:], p[:, :-1, :-1], out=get("D", n, s + 1, w + 1))  # m[y, x] > m[y-1, x-1]
     keep_d = torch.gt(g[..., :-1, :-1], g[..., 1:, 1:], out=get("E", n, s, w))
     g = torch.gt(p[:, 1:, :-1], p[:, :-1, 1:], out=g)  # m[y, x-1] > m[y-1, x]
     keep_a = torch.gt(g[..., :-1, 1:], g[..., 1:, :-1], out=get("H", n, s, w))
     keep_diag = torch.lerp(keep_a, keep_d, down_right, out=keep_a)
-    axis = horizontal.add_(vertical)  # the two are exclusive
-    return torch.lerp(keep_diag, keep_axis, axis, out=get(out, n, s, w))
+    keep = torch.lerp(keep_diag, keep_v, vertical, out=get(out, n, s, w))
+    return torch.lerp(keep, keep_h, horizontal, out=keep)  # horizontal and vertical are exclusive
 
 
 @functools.lru_cache(maxsize=None)
@@ -446,20 +462,23 @@ def edge_features(
     return EdgeFeatures(*f)
 
 
-#: Elements of one strip of :func:`_edge_features` on CPU: its two dozen buffers stay in L2 cache.
+#: Elements of one strip of :func:`_edge_features` on CPU per intra-op thread: its ten buffers stay
+#: in (about) L2 cache, and strips are large enough that the per-operation overhead stays moderate.
 _STRIP_ELEMENTS = 1 << 16
 
 
 def _edge_features(input: torch.Tensor, low: float, high: float, sigma: float, relative: bool, link: bool,
-                   gradients: bool = True, strip_elements: int = _STRIP_ELEMENTS):
+                   gradients: bool = True, strip_elements: Optional[int] = None):
     """Unchecked core of :func:`edge_features` (B >= 1). ``gx``, ``gy`` are None unless ``gradients``.
 
-    On CPU the image is processed in strips of rows (``strip_elements``
-    pixels each, with the halo of rows that blur, Sobel and NMS need), every
-    step writing into buffers reused from strip to strip: whole-image
-    intermediates would go through main memory at every step. Each pixel gets
-    the same operations as with one strip, so the strip size does not change
-    the results. On other devices one strip holds the whole batch.
+    On CPU each image is processed in strips of rows (about
+    ``strip_elements`` pixels each, plus the halo of rows that blur, Sobel
+    and NMS need), every step writing into buffers reused from strip to strip,
+    which then stay in L2 cache: whole-image intermediates would go through
+    main memory at every step. Each pixel gets the same operations whatever
+    the strips, so their size does not change the results (tested).
+    ``strip_elements=0`` (the default on other devices, where launches cost
+    more than memory traffic) makes one strip of the whole batch.
 
     When autograd records (float input that requires grad), blur and Sobel run
     on the whole image with differentiable operations, and only the masks and
@@ -508,12 +527,15 @@ def _edge_features(input: torch.Tensor, low: float, high: float, sigma: float, r
     else:
         low_sq, high_sq = _dtype_constant((low / scale) ** 2, dtype), _dtype_constant((high / scale) ** 2, dtype)
 
-    if device.type == "cpu":
+    if strip_elements is None:
+        # each thread's share of an op stays about the same (ops split across intra-op threads)
+        strip_elements = _STRIP_ELEMENTS * torch.get_num_threads() if device.type == "cpu" else 0
+    if strip_elements > 0:
         group, rows = 1, max(1, min(h, strip_elements // (w + 2)))
-    else:
+    else:  # one strip: the whole batch
         group, rows = b, h
     scratch = _Scratch(dtype, device)
-    one = torch.ones((), dtype=dtype, device=device)
+    one, zero = torch.ones((), dtype=dtype, device=device), torch.zeros((), dtype=dtype, device=device)
     for i in range(0, b, group):
         images = slice(i, i + group)
         n = min(group, b - i)
@@ -542,8 +564,12 @@ def _edge_features(input: torch.Tensor, low: float, high: float, sigma: float, r
             sq = sq[:, 1:-1, 1:-1]
             kq = torch.mul(sq, keep, out=ridge_sq[images, y0:y1] if relative else scratch.get("A", n, s, w))
             # sqrt(sq) * keep, through 1 where keep = 0: sqrt(0) is ~20x slower than sqrt(1) on CPU
-            root = torch.lerp(one, kq, keep, out=scratch.get("B", n, s, w)).sqrt_().mul_(keep)
-            _mul_into(root, scale, magnitude[images, 0, y0:y1], scratch)
+            root = torch.lerp(one, kq, keep, out=scratch.get("B", n, s, w)).sqrt_()
+            mag = magnitude[images, 0, y0:y1]
+            if mag.dtype == dtype:  # 0 + scale * root * keep: root * scale on the ridge (as (root * keep) * scale)
+                torch.addcmul(zero, root, keep, value=scale, out=mag)
+            else:
+                mag.copy_(torch.addcmul(zero, root, keep, value=scale, out=scratch.get("cast", n, s, w)))
             if relative:
                 torch.maximum(peak[images], sq.amax(dim=(1, 2), keepdim=True), out=peak[images])
             else:  # float comparisons, then a fast float -> bool copy: a float -> bool comparison is slower

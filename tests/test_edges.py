@@ -507,3 +507,79 @@ def test_cuda_matches_cpu():
     assert b.edges.device.type == "cuda"
     torch.testing.assert_close(b.magnitude.cpu(), a.magnitude, atol=1e-6, rtol=1e-5)
     assert (b.edges.cpu() == a.edges).float().mean() > 0.999
+
+
+# --------------------------------------------------------------------------- strips, fast path
+
+
+def reference_nms(m: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor) -> torch.Tensor:
+    """Direct bool formulation of the NMS rule (zero outside the image, '>' before, '>=' after)."""
+    p = F.pad(m, (1, 1, 1, 1))
+    c = p[..., 1:-1, 1:-1]
+    shifted = lambda dy, dx: p[..., 1 + dy:p.shape[-2] - 1 + dy, 1 + dx:p.shape[-1] - 1 + dx]  # noqa: E731
+    pairs = {"h": ((0, -1), (0, 1)), "v": ((-1, 0), (1, 0)), "d": ((-1, -1), (1, 1)), "a": ((-1, 1), (1, -1))}
+    keep = {k: (c > shifted(*before)) & (c >= shifted(*after)) for k, (before, after) in pairs.items()}
+    slope = gy / gx
+    steep = slope.abs()
+    horizontal, vertical = steep < math.tan(math.pi / 8), steep > math.tan(3 * math.pi / 8)
+    diag = torch.where(slope > 0, keep["d"], keep["a"])
+    return torch.where(horizontal, keep["h"], torch.where(vertical, keep["v"], diag))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_nms_matches_reference_with_ties_and_zeros(dtype):
+    g = torch.Generator().manual_seed(11)
+    m = torch.randint(0, 4, (3, 1, 23, 29), generator=g).to(dtype)  # many ties and zeros
+    gx = torch.randint(-3, 4, m.shape, generator=g).to(dtype)
+    gy = torch.randint(-3, 4, m.shape, generator=g).to(dtype)
+    assert non_maximum_suppression(m, gx, gy).equal(reference_nms(m, gx, gy))
+
+
+def _all_outputs(x, strip_elements, **kw):
+    from e2h_torch.edges import _edge_features
+
+    return _edge_features(x, kw.get("low", 0.02), kw.get("high", 0.05), kw.get("sigma", 1.0),
+                          kw.get("relative", False), kw.get("link", True), True, strip_elements)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1.0, 2.2])
+@pytest.mark.parametrize("kind", ["uint8", "float32", "float64", "rgb"])
+@pytest.mark.parametrize("relative", [False, True])
+def test_strip_size_does_not_change_results(sigma, kind, relative):
+    x = _batch(2, 3 if kind == "rgb" else 1, seed=5, h=37, w=23)
+    x = to_uint8(x) if kind == "uint8" else x.double() if kind == "float64" else x
+    low, high = (0.1, 0.3) if relative else (0.02, 0.05)
+    whole = _all_outputs(x, 10 ** 9, sigma=sigma, relative=relative, low=low, high=high)
+    for strip_elements in (1, 25, 100, 26 * 5, 0):  # 1 row per strip, 1, 4, 5 rows (37 = 7 * 5 + 2), the batch
+        strips = _all_outputs(x, strip_elements, sigma=sigma, relative=relative, low=low, high=high)
+        for a, b in zip(strips, whole):
+            assert torch.equal(a, b), strip_elements
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1.0])
+def test_autograd_path_equals_inference_path(sigma):
+    x = _batch(2, 1, seed=6, h=40, w=33).requires_grad_(True)
+    recorded = edge_features(x, 0.02, 0.05, sigma)
+    assert recorded.magnitude.requires_grad and recorded.gx.requires_grad
+    with torch.no_grad():
+        plain = edge_features(x, 0.02, 0.05, sigma)
+    for a, b in zip(recorded, plain):
+        assert torch.equal(a.detach(), b)
+
+
+def test_large_frame_matches_reference_pipeline():
+    """720p-like frame, default strips: the outputs equal a direct whole-image formulation."""
+    img = natural_image(150, 410, seed=12, noise=0.03)
+    u8 = to_uint8(img)[None]
+    for sigma in (0.0, 1.0):
+        f = edge_features(u8, 20 / OPENCV_SCALE, 40 / OPENCV_SCALE, sigma)
+        x = u8.float()
+        if sigma:
+            x = gaussian_blur(x, sigma)
+        sx, sy = (t * 8 for t in sobel_gradients(x))  # exact: Sobel sums of the 0..255 image
+        sq = sx * sx + sy * sy
+        keep = reference_nms(sq, sx, sy)
+        assert torch.equal(f.edges & ~keep, torch.zeros_like(keep))
+        ridge = torch.where(keep, sq.sqrt() / OPENCV_SCALE, torch.zeros_like(sq))
+        torch.testing.assert_close(f.magnitude, ridge, rtol=1e-6, atol=1e-7)
+        assert (f.magnitude > 0).equal(keep & (sq > 0))

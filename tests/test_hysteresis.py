@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from collections import deque
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -253,3 +254,25 @@ def test_backends_agree_on_canny_candidates():
     assert a.equal(b)
     np.testing.assert_array_equal(a.numpy(), reference_hysteresis(weak.numpy(), strong.numpy()))
     assert a.equal(canny(x, 0.01, 0.05, 1.0)[1])
+
+
+@pytest.mark.parametrize("density,h,w", [(0.05, 40, 60), (0.3, 80, 90), (0.45, 400, 400)])
+def test_opencv_label_lookups(density, h, w):
+    """Few labels (8-bit look-up), many labels (np.take) and >= 65535 candidates (32-bit labels)."""
+    weak, strong = random_masks(1, h, w, density, 0.1, seed=int(density * 1000) + h)
+    n_labels = cv2.connectedComponents(weak.numpy()[0, 0].view(np.uint8), connectivity=8)[0]
+    assert (n_labels <= 256) == (density < 0.1) and strong.any()
+    got = hysteresis(weak, strong, backend="opencv")
+    np.testing.assert_array_equal(got.numpy(), hysteresis(weak, strong, backend="torch").numpy())
+    if h * w < 10000:
+        np.testing.assert_array_equal(got.numpy(), reference_hysteresis(weak.numpy(), strong.numpy()))
+    if density > 0.4:
+        assert int(weak.sum()) >= 65535
+
+
+def test_opencv_many_seeds():
+    """More than 1/8 of the pixels are seeds: the seeds' labels come from a masked copy of the labels."""
+    weak, strong = random_masks(2, 50, 70, 0.6, 0.5, seed=77)
+    assert strong.float().mean() > 1 / 8
+    got = hysteresis(weak, strong, backend="opencv")
+    np.testing.assert_array_equal(got.numpy(), reference_hysteresis(weak.numpy(), strong.numpy()))
