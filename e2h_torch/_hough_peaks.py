@@ -6,27 +6,25 @@ from typing import Tuple
 import torch
 
 
-#: The 3x3 box sum of the accumulator around the centre of a full, sharp
-#: circle of unit strength (see ``vote_centres``) is about this value; the
-#: peak score is the box sum divided by it, so an ideal circle scores ~1.
-BOX3_FULL_CIRCLE = 3.0
-
-
 def accumulator_peaks(
-    acc: torch.Tensor, n_candidates: int, threshold: float, *, scale: float = 1.0
+    acc: torch.Tensor, n_candidates: int, threshold: float, *, scale: float = 1.0, box: int = 3, radius: int = 2
 ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Top local maxima of the box-smoothed accumulator, per image.
 
-    A pixel is a peak if its 3x3 box sum is >= ``threshold`` (in units of
-    ``BOX3_FULL_CIRCLE``) and >= every box sum of its 5x5 neighbourhood
-    (replicate border). The test runs sparsely, on the pixels above the
-    threshold only, and the top ``n_candidates`` per image are kept.
+    The peak score of a pixel is ``scale`` times the sum of the accumulator
+    over its ``box`` x ``box`` window (``box`` 3 or 1, zero padding). A pixel
+    is a peak if its score is >= ``threshold`` and >= every score of its
+    ``(2 radius + 1)``-square neighbourhood (replicate border). The test runs
+    sparsely, on the pixels above the threshold only, and the top
+    ``n_candidates`` per image are kept.
 
     Args:
         acc: (B, H, W) accumulator (detached internally for the choice).
         n_candidates: how many maxima to keep per image (fixed, padded).
-        threshold: minimum peak score (box sum / ``BOX3_FULL_CIRCLE``), > 0.
-        scale: factor applied to the accumulator first.
+        threshold: minimum peak score, > 0.
+        scale: factor applied to the box sums (1 / the box sum of an ideal circle).
+        box: 3 (3x3 box sum) or 1 (the accumulator itself).
+        radius: half-size of the local-maximum neighbourhood.
 
     Returns:
         ``(xi, yi, score, alive)``, each (B, C): integer peak position,
@@ -35,7 +33,8 @@ def accumulator_peaks(
     b, h, w = acc.shape
     dev = acc.device
     c = max(1, min(n_candidates, h * w))
-    a3 = box3(acc.detach()).mul_(scale / BOX3_FULL_CIRCLE).reshape(-1)
+    a = acc.detach()
+    a3 = (box3(a) if box == 3 else a * 1.0).mul_(scale).reshape(-1)
     thr = max(float(threshold), 1e-12)
     f = torch.nonzero(a3 >= thr).squeeze(1)
     xi = torch.zeros(b, c, dtype=torch.long, device=dev)
@@ -50,8 +49,8 @@ def accumulator_peaks(
     rem = f - bb * hw
     y = torch.div(rem, w, rounding_mode="floor")
     x = rem - y * w
-    d = torch.arange(-2, 3, device=dev)
-    ny = (y[:, None] + d[None, :]).clamp(0, h - 1)  # (M, 5)
+    d = torch.arange(-radius, radius + 1, device=dev)
+    ny = (y[:, None] + d[None, :]).clamp(0, h - 1)  # (M, 2 radius + 1)
     nx = (x[:, None] + d[None, :]).clamp(0, w - 1)
     nb = (bb * hw)[:, None, None] + ny[:, :, None] * w + nx[:, None, :]
     is_max = v >= a3[nb.reshape(len(f), -1)].amax(1)

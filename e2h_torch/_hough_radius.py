@@ -1,8 +1,9 @@
 """Circle Hough, stage 2: radial histogram radius and least-squares refinement (private).
 
 For each candidate centre, the edge points of an annulus around it are
-found through a dense map of point ids and gathered from the sparse edge
-points, so the cost is O(B * C * window) and independent of the image size.
+gathered from the sparse edge points (sorted by pixel index: each window row
+is a contiguous run, found by binary search), so the cost is independent of
+the image size.
 """
 from __future__ import annotations
 
@@ -32,60 +33,81 @@ class Window(NamedTuple):
 
 
 def gather_windows(
-    pid: torch.Tensor,
-    pts: "EdgePoints",
+    pts: EdgePoints,
+    height: int,
+    width: int,
     centre: torch.Tensor,
     r_in: float,
     r_out: float,
 ) -> Window:
-    """Gather the edge points of the annulus ``r_in <= d <= r_out`` around
-    each (rounded) centre, compacted to the edge pixels only.
+    """Gather the edge points of the annulus ``r_in <= d <= r_out`` (``d`` the
+    integer pixel offset) around each rounded centre.
+
+    The points are sorted by flat pixel index (image, row, column), so those
+    of one window row are a contiguous run, found by binary search: the cost
+    is O(B * C * (rows + points in the window)), independent of the image size
+    and of the window area.
 
     Args:
-        pid: (B, H, W) int32 map, 1 + the index of the pixel's edge point in
-            ``pts``, 0 off edges.
-        pts: the edge points (sub-pixel positions, unit gradients, weights).
+        pts: the edge points (sorted by ``flat``) of (B, H, W) images.
+        height, width: the image size.
         centre: (B, C, 2) float (x, y).
         r_in, r_out: annulus radii around the rounded centre (pixels).
 
     Returns:
-        :class:`Window` of (B, C, N) tensors, N the largest edge-pixel count of
-        any candidate; padding slots have ``w = 0``.
+        :class:`Window` of (B, C, N) tensors, row-major order within each
+        window, N the largest point count of any candidate; padding slots
+        have ``w = 0``.
     """
-    b, h, w = pid.shape
-    c = centre.shape[1]
-    dev = pid.device
+    b, c = centre.shape[:2]
+    dev = centre.device
+    dtype = pts.x.dtype
     half = int(math.ceil(r_out))
-    d = torch.arange(-half, half + 1, device=dev)
-    oy, ox = torch.meshgrid(d, d, indexing="ij")
-    rr = (ox * ox + oy * oy).to(torch.float64)
-    ring = (rr >= max(0.0, r_in) ** 2) & (rr <= r_out ** 2)
-    ox = ox[ring]
-    oy = oy[ring]
     ci = torch.round(centre.detach()).long()
-    xx = ci[..., 0, None] + ox  # (B, C, M)
-    yy = ci[..., 1, None] + oy
-    inside = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < h)
-    pix = yy.clamp(0, h - 1) * w + xx.clamp(0, w - 1)
-    m = int(ring.sum())
-    ids = torch.gather(pid.reshape(b, -1), 1, pix.reshape(b, -1)).reshape(b, c, m)
-    sel = inside & (ids > 0)
-    cnt = sel.sum(-1)
-    n = max(1, int(cnt.max())) if cnt.numel() else 1
-    pos = torch.cumsum(sel, -1) - 1
-    f = torch.nonzero(sel.reshape(-1)).squeeze(1)
-    row = torch.div(f, m, rounding_mode="floor")
-    dest = row * n + pos.reshape(-1)[f]
+    cx, cy = ci[..., 0], ci[..., 1]
+    dy = torch.arange(-half, half + 1, device=dev)
+    yy = cy[..., None] + dy  # (B, C, R) window rows
+    # half-width of the annulus on each row: |dx| <= sqrt(r_out^2 - dy^2)
+    hx = torch.floor(torch.sqrt((r_out * r_out - (dy * dy).to(torch.float64)).clamp_min(0.0)) + 1e-9).long()
+    x_lo = (cx[..., None] - hx).clamp_min(0)
+    x_hi = (cx[..., None] + hx).clamp_max(width - 1)
+    row_ok = (yy >= 0) & (yy < height) & (x_lo <= x_hi)
+    base = (torch.arange(b, device=dev) * (height * width)).view(b, 1, 1) + yy.clamp(0, height - 1) * width
+    flat = pts.flat
+    start = torch.searchsorted(flat, (base + x_lo).reshape(-1))
+    stop = torch.searchsorted(flat, (base + x_hi + 1).reshape(-1))
+    cnt = torch.where(row_ok.reshape(-1), stop - start, torch.zeros_like(start))
+    total = int(cnt.sum())
+    seg = torch.repeat_interleave(torch.arange(cnt.numel(), device=dev), cnt)  # (T,) row segment of each point
+    seg_first = torch.cumsum(cnt, 0) - cnt
+    p = start[seg] + (torch.arange(total, device=dev) - seg_first[seg])  # (T,) point indices
+    cand = torch.div(seg, 2 * half + 1, rounding_mode="floor")  # (T,) candidate b * C + c
+    # the annulus test on integer offsets
+    f = flat[p] - torch.div(cand, c, rounding_mode="floor") * (height * width)
+    py = torch.div(f, width, rounding_mode="floor")
+    px = f - py * width
+    ox = px - cx.reshape(-1)[cand]
+    oy = py - cy.reshape(-1)[cand]
+    rr = (ox * ox + oy * oy).to(torch.float64)
+    keep = (rr >= max(0.0, r_in) ** 2) & (rr <= r_out ** 2)
+    p = p[keep]
+    cand = cand[keep]
+    per = torch.bincount(cand, minlength=b * c)
+    n = max(1, int(per.max())) if per.numel() else 1
+    slot = torch.arange(p.numel(), device=dev) - (torch.cumsum(per, 0) - per)[cand]
+    dest = cand * n + slot
     gidx = torch.zeros(b * c * n, dtype=torch.long, device=dev)
-    gidx[dest] = ids.reshape(-1)[f].long() - 1
-    ok = torch.zeros(b * c * n, dtype=torch.bool, device=dev)
-    ok[dest] = True
+    gidx[dest] = p
+    ok = torch.zeros(b * c * n, dtype=dtype, device=dev)
+    ok[dest] = 1.0
     gidx = gidx.view(b, c, n)
     ok = ok.view(b, c, n)
     if pts.x.numel() == 0:
-        z = torch.zeros(b, c, n, dtype=pts.x.dtype, device=dev)
+        z = torch.zeros(b, c, n, dtype=dtype, device=dev)
         return Window(z, z, z, z, z)
-    return Window(pts.x[gidx], pts.y[gidx], pts.nx[gidx], pts.ny[gidx], pts.weight[gidx] * ok)
+    g = gidx.reshape(-1)
+    return Window(*(t.index_select(0, g).view(b, c, n) for t in (pts.x, pts.y, pts.nx, pts.ny)),
+                  pts.weight.index_select(0, g).view(b, c, n) * ok)
 
 
 def _consistent(win: Window, cx: torch.Tensor, cy: torch.Tensor, sign: float) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -14,9 +14,9 @@ import torch
 import torch.nn.functional as F
 
 #: Number of vote samples (edge points x radii) scattered per chunk; bounds the
-#: temporary memory of the voting loop (about 100 bytes per sample) and keeps
+#: temporary memory of the voting loop (about 40 bytes per sample) and keeps
 #: it in cache.
-VOTE_CHUNK = 1 << 16
+VOTE_CHUNK = 1 << 15
 #: Downsampling factor of the vote accumulator for bands with
 #: ``r_lo >= ACC_FACTOR_MIN_RADIUS`` (see :func:`accumulator_factor`).
 ACC_FACTOR = 2
@@ -47,6 +47,23 @@ def _safe_norm(gx: torch.Tensor, gy: torch.Tensor) -> torch.Tensor:
     return torch.sqrt(gx * gx + gy * gy + tiny)
 
 
+def flat_nonzero(mask: torch.Tensor) -> torch.Tensor:
+    """Indices of the True elements of a bool tensor, flattened, increasing.
+
+    ``torch.nonzero`` tests every element; most bytes of an edge mask are
+    False, so the 8-byte words are tested first and only the non-zero words
+    are expanded (about 4x faster on edge maps).
+    """
+    m = mask.reshape(-1)
+    n = m.numel()
+    if n < 4096 or n % 8 or m.storage_offset() % 8 or mask.device.type != "cpu":
+        return torch.nonzero(m).squeeze(1)
+    words = m.view(torch.int64)
+    nzw = torch.nonzero(words).squeeze(1)
+    sub = torch.nonzero(m.view(torch.uint8).view(-1, 8).index_select(0, nzw).view(-1)).squeeze(1)
+    return nzw.index_select(0, sub >> 3).mul_(8).add_(sub & 7)
+
+
 def edge_points(
     magnitude: torch.Tensor,
     gx: torch.Tensor,
@@ -69,14 +86,14 @@ def edge_points(
     b_, _, h, w = gx.shape
     gxf = gx.reshape(-1)
     gyf = gy.reshape(-1)
-    flat = torch.nonzero(edges.reshape(-1)).squeeze(1)
+    flat = flat_nonzero(edges)
     hw = h * w
     batch = torch.div(flat, hw, rounding_mode="floor")
     rem = flat - batch * hw
     yi = torch.div(rem, w, rounding_mode="floor")
     xi = rem - yi * w
-    ax = gxf[flat]
-    ay = gyf[flat]
+    ax = gxf.index_select(0, flat)
+    ay = gyf.index_select(0, flat)
     norm = _safe_norm(ax, ay)
     nx = ax / norm
     ny = ay / norm
@@ -93,9 +110,9 @@ def edge_points(
         lo = flat - step
         hi = flat + step
         floor = torch.finfo(gx.dtype).tiny ** 0.25
-        lm = torch.log(_safe_norm(gxf[lo], gyf[lo]).clamp_min(floor))
+        lm = torch.log(_safe_norm(gxf.index_select(0, lo), gyf.index_select(0, lo)).clamp_min(floor))
         l0 = torch.log(norm.clamp_min(floor))
-        lp = torch.log(_safe_norm(gxf[hi], gyf[hi]).clamp_min(floor))
+        lp = torch.log(_safe_norm(gxf.index_select(0, hi), gyf.index_select(0, hi)).clamp_min(floor))
         den = lm - 2.0 * l0 + lp
         ok = inside & (den < -1e-6)
         den_safe = torch.where(ok, den, torch.full_like(den, -1.0))
@@ -107,7 +124,7 @@ def edge_points(
         off = torch.zeros_like(xf)
         xs, ys = xf, yf
     length = 1.0 / torch.maximum(nx.abs(), ny.abs()).clamp_min(0.5)
-    weight = magnitude.reshape(-1)[flat] * length / unit
+    weight = magnitude.reshape(-1).index_select(0, flat) * length / unit
     return EdgePoints(batch, flat, xs, ys, nx, ny, weight, off)
 
 
@@ -159,10 +176,6 @@ def vote_centres(
     (about ``min(3 f, band width + f)`` in a 3x3 box). Differentiable with
     respect to the weights and the vote positions.
 
-    Without autograd, the four bilinear taps are accumulated as the four
-    moments ``(w, w fx, w fy, w fx fy)`` of each vote at its base pixel
-    (two complex64 scatters) and recombined into the four taps once per image:
-    the same sums in another order.
     """
     dtype = pts.x.dtype
     device = pts.x.device
@@ -192,7 +205,7 @@ def vote_centres(
     per = max(1, chunk // ns)
     if grad:
         return _vote_autograd(pts, ux, uy, sr, wr, batch_size, hp, wp, pad, ha, wa, clamp, per)
-    return _vote_moments(pts, ux, uy, sr, wr, batch_size, hp, wp, pad, ha, wa, clamp, per)
+    return _vote_fast(pts, ux, uy, sr, wr, batch_size, hp, wp, pad, ha, wa, clamp, per)
 
 
 def _image_ranges(batch: torch.Tensor, batch_size: int) -> List[Tuple[int, int]]:
@@ -203,34 +216,25 @@ def _image_ranges(batch: torch.Tensor, batch_size: int) -> List[Tuple[int, int]]
     return list(zip(starts, ends))
 
 
-def _vote_moments(pts: EdgePoints, ux: torch.Tensor, uy: torch.Tensor, sr: torch.Tensor, wr: torch.Tensor,
-                  batch_size: int, hp: int, wp: int, pad: int, ha: int, wa: int, clamp: bool,
-                  per: int) -> torch.Tensor:
-    """No-autograd voting: per image, chunks of points with all their samples,
-    in preallocated buffers; moments (w + i w fx, w fy + i w fx fy) scattered
-    at the base pixel of each vote, then recombined into bilinear taps."""
+def _vote_fast(pts: EdgePoints, ux: torch.Tensor, uy: torch.Tensor, sr: torch.Tensor, wr: torch.Tensor,
+               batch_size: int, hp: int, wp: int, pad: int, ha: int, wa: int, clamp: bool, per: int) -> torch.Tensor:
+    """No-autograd voting: per image, chunks of consecutive points with all
+    their samples (their votes land in a band of rows, which stays in cache),
+    computed in place in preallocated buffers; the four taps are scattered
+    with ``scatter_add_`` at shifted views of the accumulator."""
     dtype, device = ux.dtype, ux.device
     ns = sr.shape[0]
     m = ns * min(per, ux.numel())
     exact = hp * wp < 2 ** (24 if dtype == torch.float32 else 53) and dtype in (torch.float32, torch.float64)
-    cdtype = torch.complex64 if dtype == torch.float32 else torch.complex128
-    bx = torch.empty(m, dtype=dtype, device=device)
-    by = torch.empty(m, dtype=dtype, device=device)
-    x0 = torch.empty(m, dtype=dtype, device=device)
-    y0 = torch.empty(m, dtype=dtype, device=device)
-    wv = torch.empty(m, dtype=dtype, device=device)
+    bx, by, x0, y0, wv, w1, w11, t = (torch.empty(m, dtype=dtype, device=device) for _ in range(8))
     idx = torch.empty(m, dtype=torch.long, device=device)
-    mom = torch.empty(2, m, 2, dtype=dtype, device=device)  # [[w, w fx], [w fy, w fx fy]] per sample
-    mom[0, :, 0] = 1.0
-    acc_a = torch.empty(hp * wp, dtype=cdtype, device=device)  # w + i w fx
-    acc_b = torch.empty(hp * wp, dtype=cdtype, device=device)  # w fy + i w fx fy
+    acc = torch.empty(hp * wp, dtype=dtype, device=device)
     fwp = torch.tensor(float(wp), dtype=dtype, device=device)
     out = torch.zeros(batch_size, ha, wa, dtype=dtype, device=device)
     for b, (s0, s1) in enumerate(_image_ranges(pts.batch, batch_size)):
         if s1 <= s0:
             continue
-        acc_a.zero_()
-        acc_b.zero_()
+        acc.zero_()
         for p0 in range(s0, s1, per):
             p1 = min(p0 + per, s1)
             k = ns * (p1 - p0)
@@ -242,32 +246,24 @@ def _vote_moments(pts: EdgePoints, ux: torch.Tensor, uy: torch.Tensor, sr: torch
             fx0 = torch.floor(cx, out=x0[:k].view(ns, -1))
             fy0 = torch.floor(cy, out=y0[:k].view(ns, -1))
             ik = idx[:k]
-            if exact:  # y0 * wp + x0 is exact in this float type
-                ik.copy_(torch.addcmul(fx0, fy0, fwp).view(-1))
+            if exact:  # y0 * wp + x0 is exact in this float type: one conversion
+                ik.copy_(torch.addcmul(fx0, fy0, fwp, out=t[:k].view(ns, -1)).view(-1))
             else:
                 ik.copy_(fy0.view(-1)).mul_(wp).add_(fx0.view(-1).long())
             fx = cx.sub_(fx0).view(-1)
             fy = cy.sub_(fy0).view(-1)
             w = torch.mul(pts.weight[p0:p1], wr, out=wv[:k].view(ns, -1)).view(-1)
-            ma = mom[0, :k]
-            mb = mom[1, :k]
-            ma[:, 1] = fx
-            ma.mul_(w[:, None])  # (w, w fx)
-            torch.mul(ma, fy[:, None], out=mb)  # (w fy, w fx fy)
-            acc_a.scatter_add_(0, ik, torch.view_as_complex(ma))
-            acc_b.scatter_add_(0, ik, torch.view_as_complex(mb))
-            mom[0, :k, 0] = 1.0
-        a = torch.view_as_real(acc_a).view(hp, wp, 2)
-        c = torch.view_as_real(acc_b).view(hp, wp, 2)
-        m0, mx, my, mxy = a[..., 0], a[..., 1], c[..., 0], c[..., 1]
-        ys, xs = slice(pad, pad + ha), slice(pad, pad + wa)
-        ym, xm = slice(pad - 1, pad + ha - 1), slice(pad - 1, pad + wa - 1)
-        o = out[b]
-        # tap (0, 0): w (1 - fx) (1 - fy); (0, 1): w fx (1 - fy); (1, 0): w (1 - fx) fy; (1, 1): w fx fy
-        o.copy_(m0[ys, xs]).sub_(mx[ys, xs]).sub_(my[ys, xs]).add_(mxy[ys, xs])
-        o.add_(mx[ys, xm]).sub_(mxy[ys, xm])
-        o.add_(my[ym, xs]).sub_(mxy[ym, xs])
-        o.add_(mxy[ym, xm])
+            a10 = torch.mul(w, fy, out=w1[:k])  # w fy
+            w.sub_(a10)  # w (1 - fy)
+            a11 = torch.mul(a10, fx, out=w11[:k])  # w fx fy
+            a10.sub_(a11)  # w (1 - fx) fy
+            a01 = fx.mul_(w)  # w fx (1 - fy)
+            w.sub_(a01)  # w (1 - fx) (1 - fy)
+            acc.scatter_add_(0, ik, w)
+            acc[1:].scatter_add_(0, ik, a01)
+            acc[wp:].scatter_add_(0, ik, a10)
+            acc[wp + 1:].scatter_add_(0, ik, a11)
+        out[b] = acc.view(hp, wp)[pad:pad + ha, pad:pad + wa]
     return out
 
 

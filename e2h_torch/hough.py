@@ -33,19 +33,25 @@ Algorithm
 2. *Centres.* Every edge point votes along its gradient direction at radius
    samples from ``r_min`` to ``r_max`` (spacing ``radius_step`` <= 0.5 px),
    towards the centre of a bright disk, of a dark disk or both (``polarity``),
-   with weight ``w * dr / (2 pi r)``, split bilinearly over four pixels; votes
-   outside the image are dropped. The accumulator is (B, H, W) per radius band
-   (never (B, n_radii, H, W)); the work is O(edge pixels x radii). Radius
-   ranges wider than 3x are split into bands of ratio <= 3 (overlapping by
-   1 px), each with its own accumulator.
-3. *Peaks.* Local maxima (5x5) of the 3x3 box sum of the accumulator, scaled so
+   with weight ``w * dr / (2 pi r)``, split bilinearly over the four
+   accumulator pixels around the vote; votes outside the image are dropped.
+   The accumulator is (B, H, W) per radius band, or, with ``refine="fit"``
+   and bands with ``r_lo >= 8`` px, (B, ceil(H / 2), ceil(W / 2)): downsampled
+   by a factor f = 2 (``_hough_vote.ACC_FACTOR``; accumulator pixel (i, j)
+   is centred on image position (2 j + 0.5, 2 i + 0.5)), the votes still
+   split bilinearly at their sub-pixel position in it; the least-squares fit
+   (step 5) gives the precision. Never (B, n_radii, H, W); the work is
+   O(edge pixels x radii). Radius ranges wider than 3x are split into bands
+   of ratio <= 3 (overlapping by 1 px), each with its own accumulator.
+3. *Peaks.* Local maxima of the box sum of the accumulator (f = 1: 3x3 box,
+   maxima over 5x5; f = 2: the accumulator pixel, maxima over 3x3), scaled so
    that a full circle of unit strength scores about 1, above
    ``candidate_fraction * threshold`` (tested sparsely on the pixels above
    it), the ``max(4K, K + 16)`` best per image, refined by the weighted
    centroid of their 3x3 accumulator window; a greedy pass at
    ``min_distance - 2`` px drops duplicates and the ``2K + 8`` best go on.
 4. *Radius.* For each centre, a radial histogram of the weights of the
-   direction-consistent edge points in a window around it (gradient within
+   direction-consistent edge points in an annulus around it (gradient within
    30 degrees of the radial direction, with the polarity's sign), each point
    adding ``w / (2 pi d)`` at its distance ``d`` (bins of 0.5 px, linear
    binning, [1, 2, 1] smoothing); the radius is its highest bin refined by a
@@ -53,8 +59,10 @@ Algorithm
 5. *Refinement* (``refine="fit"``, the default): a weighted least-squares
    circle fit (algebraic Kasa fit, then Gauss-Newton steps on the geometric
    distance with a Tukey weight, bands 1.5, 1, 1 px) to the sub-pixel edge
-   points near the stage-4 circle. ``refine="centroid"`` stops after steps 3
-   and 4.
+   points near the stage-4 circle; with a downsampled accumulator (whose
+   peak may be 2-3 px off, for partial arcs or on clutter) the fit runs
+   twice: first with bands 3, 2 px, then as above from its circle. ``refine="centroid"`` stops after steps 3 and 4
+   (on a full-resolution accumulator).
 6. *Score and selection.* ``score`` is an angular coverage: the final circle
    is cut into sectors of about 2 px of arc; each sector takes the largest
    edge strength among the direction-consistent edge points within 1 px of
@@ -71,9 +79,16 @@ Algorithm
    in the image is not known and not corrected).
 
 Memory: :func:`hough_circles` computes edge features on sub-batches of at
-most ``EDGE_CHUNK_PIXELS`` pixels; votes are scattered in chunks of
-``VOTE_CHUNK`` samples; the transform keeps about 4 dense float maps per
-image plus the accumulator.
+most ``EDGE_CHUNK_PIXELS`` pixels and keeps only the sparse edge points
+(sorted by pixel index: the annulus around a candidate is found by binary
+search, no dense map is kept); votes are scattered image by image into one
+padded accumulator, in chunks of ``VOTE_CHUNK`` samples; the output keeps one
+(B, H / f, W / f) accumulator per band at a time.
+
+Speed (CPU, inference): without autograd the votes are computed in place in
+preallocated, cache-sized buffers and scattered with ``scatter_add_``
+(``_hough_vote._vote_fast``); with autograd, a differentiable ``index_add``
+path gives the same accumulator.
 
 Differentiability: with float input, ``circles`` and ``score`` are
 differentiable functions of the input through the gradients, the sub-pixel
@@ -310,17 +325,17 @@ def hough_circles(
     unit = unit_edge_strength(float(sigma))
     b, _, h, w = grey.shape
     # edge features in sub-batches of <= EDGE_CHUNK_PIXELS pixels: their
-    # temporaries dominate the peak memory; only sparse points and four dense
-    # maps per image are kept
+    # temporaries dominate the peak memory; only the sparse edge points are kept
     step = max(1, EDGE_CHUNK_PIXELS // (h * w))
-    parts = []
+    parts, sizes = [], []
     for i in range(0, b, step):
         mag, edges, gx, gy = get_edge_features(grey[i:i + step], float(low_threshold), float(high_threshold),
                                                float(sigma), relative, True)
         parts.append(_prepare(mag, edges, gx, gy, unit))
+        sizes.append(mag.shape[0])
         del mag, edges, gx, gy
     del grey
-    prep = _merge(parts, h, w)
+    prep = _merge(parts, h, w, sizes)
     del parts
     return _search(prep, b, h, w, r_min, r_max, int(max_circles),
                    r_min if min_distance is None else float(min_distance), float(threshold), polarity, refine,
@@ -363,31 +378,21 @@ def _empty(b: int, k: int, dtype: torch.dtype, device: torch.device) -> HoughRes
 
 
 class _Prepared(NamedTuple):
-    pts: EdgePoints
-    pid: torch.Tensor  # (B, H, W) int32: 1 + index of the pixel's edge point in pts, 0 off edges
+    pts: EdgePoints  # sorted by flat pixel index (image, row, column)
 
 
 def _prepare(magnitude: torch.Tensor, edges: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor,
              unit: float) -> _Prepared:
-    b, _, h, w = magnitude.shape
-    pts = edge_points(magnitude, gx, gy, edges, unit=unit)
-    n = pts.flat.numel()
-    if n >= 2 ** 31 - 1:
-        raise ValueError(f"too many edge pixels ({n})")
-    pid = torch.zeros(b * h * w, dtype=torch.int32, device=magnitude.device)
-    pid[pts.flat] = torch.arange(1, n + 1, dtype=torch.int32, device=magnitude.device)
-    return _Prepared(pts, pid.view(b, h, w))
+    return _Prepared(edge_points(magnitude, gx, gy, edges, unit=unit))
 
 
-def _merge(parts: List[_Prepared], h: int, w: int) -> _Prepared:
-    """Concatenate sub-batch preparations (image and point indices shifted)."""
+def _merge(parts: List[_Prepared], h: int, w: int, sizes: List[int]) -> _Prepared:
+    """Concatenate sub-batch preparations (image indices shifted)."""
     if len(parts) == 1:
         return parts[0]
     fields: List[List[torch.Tensor]] = [[] for _ in EdgePoints._fields]
-    pids = []
     b0 = 0
-    n0 = 0
-    for p in parts:
+    for p, nb in zip(parts, sizes):
         for i, name in enumerate(EdgePoints._fields):
             t = getattr(p.pts, name)
             if name == "batch":
@@ -395,18 +400,15 @@ def _merge(parts: List[_Prepared], h: int, w: int) -> _Prepared:
             elif name == "flat":
                 t = t + b0 * h * w
             fields[i].append(t)
-        pids.append(torch.where(p.pid > 0, p.pid + n0, p.pid))
-        b0 += p.pid.shape[0]
-        n0 += p.pts.flat.numel()
-    pts = EdgePoints(*(torch.cat(f) for f in fields))
-    return _Prepared(pts, torch.cat(pids))
+        b0 += nb
+    return _Prepared(EdgePoints(*(torch.cat(f) for f in fields)))
 
 
 def _search(prep: _Prepared, b: int, h: int, w: int, r_min: float, r_max: float, k: int, min_distance: float,
             threshold: float, polarity: str, refine: str, radius_step: float, candidate_fraction: float,
             edge_sigma: Optional[float]) -> HoughResult:
     """Stages 1-6 on prepared edge points (see the module doc)."""
-    pts, pid = prep
+    pts = prep.pts
     del prep
     dtype, dev = pts.x.dtype, pts.x.device
     signs, sign = _SIGNS[polarity]
@@ -415,18 +417,26 @@ def _search(prep: _Prepared, b: int, h: int, w: int, r_min: float, r_max: float,
     cs, rs, ss, oks = [], [], [], []
     for lo, hi in radius_bands(r_min, r_max):
         radii = radius_samples(lo, hi, radius_step)
-        f = accumulator_factor(lo)
+        f = accumulator_factor(lo) if refine == "fit" else 1
         acc = vote_centres(pts, b, h, w, radii, signs, factor=f)
-        full = min(3.0 * f, (hi - lo) + f)  # box-sum mass of an ideal circle (see vote_centres)
-        xi, yi, sc, alive = accumulator_peaks(acc, n_cand, candidate_fraction * threshold, scale=3.0 / full)
+        if f == 1:  # 3x3 box sums, local maxima over 5x5 (see accumulator_peaks)
+            full, box, nms = min(3.0, (hi - lo) + 1.0), 3, 2
+        else:  # f = 2: the accumulator pixel (2x2 image pixels, bilinear), local maxima over 3x3;
+            # ``full`` measured on ideal circles so that scores match those of f = 1
+            full, box, nms = min(1.6, 0.75 + 0.6 * (hi - lo)), 1, 1
+        xi, yi, sc, alive = accumulator_peaks(acc, n_cand, candidate_fraction * threshold, scale=1.0 / full,
+                                              box=box, radius=nms)
         c0 = acc_to_image(centroid3(acc, xi, yi), f)
         del acc
         keep = greedy_min_distance(c0, sc, alive, max(0.0, min_distance - 2.0))
         top_s, top = torch.topk(torch.where(keep, sc, torch.full_like(sc, -1.0)), min(n_keep, sc.shape[1]), dim=1)
         alive = top_s > 0
         c0 = torch.gather(c0, 1, top[..., None].expand(-1, -1, 2))
-        win = gather_windows(pid, pts, c0, lo - 3.0, hi + 3.0)
+        margin = 3.0 if f == 1 else 4.0
+        win = gather_windows(pts, h, w, c0, lo - margin, hi + margin)
         r0, support = radial_histogram_radius(win, c0, lo, hi, sign)
+        if f > 1:  # a coarse accumulator peak: two rounds of the fit
+            c0, r0, _ = fit_circle(win, c0, r0, sign, bands=(3.0, 2.0))
         if refine == "fit":
             c1, r1, _ = fit_circle(win, c0, r0, sign)
         else:

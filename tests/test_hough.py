@@ -297,6 +297,106 @@ def test_gradcheck_float64():
     assert torch.autograd.gradcheck(f, (x,), eps=1e-6, atol=1e-5, rtol=1e-3, fast_mode=True)
 
 
+# --------------------------------------------------------------------------- internals of the fast path
+
+
+def _random_points(b, h, w, n, seed, dtype=torch.float64):
+    from e2h_torch._hough_vote import EdgePoints
+
+    g = torch.Generator().manual_seed(seed)
+    flat = torch.randperm(b * h * w, generator=g)[:n].sort().values
+    batch = flat // (h * w)
+    rem = flat % (h * w)
+    y = (rem // w).to(dtype) + torch.rand(n, generator=g, dtype=dtype) - 0.5
+    x = (rem % w).to(dtype) + torch.rand(n, generator=g, dtype=dtype) - 0.5
+    a = torch.rand(n, generator=g, dtype=dtype) * 2 * math.pi
+    wt = torch.rand(n, generator=g, dtype=dtype) + 0.1
+    return EdgePoints(batch, flat, x, y, torch.cos(a), torch.sin(a), wt, torch.zeros(n, dtype=dtype))
+
+
+@pytest.mark.parametrize("factor", [1, 2])
+@pytest.mark.parametrize("size, radii", [((3, 37, 45), (6.0, 9.0)), ((2, 20, 24), (30.0, 41.0))])
+def test_vote_fast_path_equals_autograd_path(factor, size, radii):
+    """The in-place scatter path (no autograd) and the differentiable path give
+    the same accumulator, with full padding and with clamping (radii larger
+    than the image), for both accumulator factors."""
+    from e2h_torch._hough_vote import EdgePoints, radius_samples, vote_centres
+
+    b, h, w = size
+    pts = _random_points(b, h, w, 300, seed=factor)
+    rs = radius_samples(*radii, 0.5)
+    with torch.no_grad():
+        fast = vote_centres(pts, b, h, w, rs, (1.0, -1.0), factor=factor, chunk=997)
+    wt = pts.weight.clone().requires_grad_(True)
+    slow = vote_centres(EdgePoints(*pts[:6], wt, pts.offset), b, h, w, rs, (1.0, -1.0), factor=factor)
+    assert fast.shape == slow.shape == (b, -(-h // factor), -(-w // factor))
+    torch.testing.assert_close(fast, slow.detach(), atol=1e-12, rtol=1e-9)
+    slow.sum().backward()
+    assert wt.grad is not None and bool(torch.isfinite(wt.grad).all())
+    # float32 agrees too (float index arithmetic)
+    p32 = EdgePoints(*(t.float() if t.is_floating_point() else t for t in pts))
+    with torch.no_grad():
+        f32 = vote_centres(p32, b, h, w, rs, (1.0, -1.0), factor=factor)
+    torch.testing.assert_close(f32.double(), fast, atol=1e-5, rtol=1e-4)
+
+
+def test_vote_is_bilinear_in_the_downsampled_accumulator():
+    """One point, one radius: its weight lands on the four accumulator pixels
+    around (p + r n - (f - 1) / 2) / f, bilinearly."""
+    from e2h_torch._hough_vote import EdgePoints, vote_centres
+
+    x, y, r = 20.3, 11.6, 6.0
+    one = lambda v: torch.tensor([v], dtype=torch.float64)  # noqa: E731
+    pts = EdgePoints(torch.tensor([0]), torch.tensor([12 * 40 + 20]), one(x), one(y), one(0.6), one(0.8),
+                     one(1.0), one(0.0))
+    with torch.no_grad():
+        acc = vote_centres(pts, 1, 30, 40, [r], (1.0,), factor=2)[0]
+    u, v = (x + r * 0.6 - 0.5) / 2, (y + r * 0.8 - 0.5) / 2
+    i, j = int(math.floor(v)), int(math.floor(u))
+    fx, fy = u - j, v - i
+    total = 1.0 / (2 * math.pi * r)  # dr = 1 for a single radius
+    expect = torch.zeros(15, 20, dtype=torch.float64)
+    expect[i, j], expect[i, j + 1] = total * (1 - fx) * (1 - fy), total * fx * (1 - fy)
+    expect[i + 1, j], expect[i + 1, j + 1] = total * (1 - fx) * fy, total * fx * fy
+    torch.testing.assert_close(acc, expect)
+
+
+@pytest.mark.parametrize("shape", [(2, 1, 64, 80), (1, 1, 7, 9), (3, 1, 33, 17)])
+def test_flat_nonzero_equals_nonzero(shape):
+    from e2h_torch._hough_vote import flat_nonzero
+
+    g = torch.Generator().manual_seed(0)
+    m = torch.rand(shape, generator=g) < 0.03
+    m[0, 0, 0, 0] = True
+    m.view(-1)[-1] = True
+    assert torch.equal(flat_nonzero(m), torch.nonzero(m.reshape(-1)).squeeze(1))
+    assert flat_nonzero(torch.zeros(shape, dtype=torch.bool)).numel() == 0
+    sub = m[..., 1:]  # not contiguous
+    assert torch.equal(flat_nonzero(sub), torch.nonzero(sub.reshape(-1)).squeeze(1))
+
+
+def test_gather_windows_equals_brute_force():
+    from e2h_torch._hough_radius import gather_windows
+
+    b, h, w = 2, 50, 70
+    pts = _random_points(b, h, w, 900, seed=5, dtype=torch.float32)
+    centre = torch.tensor([[[10.4, 12.6], [69.0, 49.0], [35.2, 24.9]], [[-3.0, 20.0], [40.0, 30.0], [0.0, 0.0]]])
+    r_in, r_out = 4.5, 11.0
+    win = gather_windows(pts, h, w, centre, r_in, r_out)
+    ci = torch.round(centre).long()
+    px = pts.flat % w
+    py = (pts.flat // w) % h
+    for i in range(b):
+        for j in range(centre.shape[1]):
+            d2 = ((px - ci[i, j, 0]) ** 2 + (py - ci[i, j, 1]) ** 2).double()
+            sel = (pts.batch == i) & (d2 >= r_in ** 2) & (d2 <= r_out ** 2)
+            k = int(sel.sum())
+            assert int((win.w[i, j] > 0).sum()) == k
+            torch.testing.assert_close(win.px[i, j, :k], pts.x[sel])  # row-major order
+            torch.testing.assert_close(win.w[i, j, :k], pts.weight[sel])
+            assert bool((win.w[i, j, k:] == 0).all())
+
+
 # --------------------------------------------------------------------------- bad input
 
 

@@ -32,9 +32,14 @@ Gaussian of about 1 px, as this project's default ``sigma=1.0``):
 
 Speed (``--speed``): 720x1280 frames with 4 circles (r 15-35) on texture with
 rectangles, lines and noise; radius range 15-35; ms per frame (best of
-``--repeat``), this project on batches of 8, OpenCV and scikit-image per frame;
-peak extra memory from ``ru_maxrss`` in a fresh subprocess per method (after
-imports and frame creation), per frame.
+``--repeat``), this project on batches of 8 (under ``torch.inference_mode``),
+OpenCV and scikit-image per frame; peak extra memory from ``ru_maxrss`` in a
+fresh subprocess per method (after imports and frame creation), per frame.
+For speed, this project gets the edge thresholds OpenCV's ``HOUGH_GRADIENT``
+uses internally: ``param1=100`` means ``Canny(50, 100)`` with the 3x3 Sobel
+(gain 8) on 0..255 grey levels, i.e. gradient magnitudes of 50 / (8 * 255) and
+100 / (8 * 255) in this project's units (intensity per pixel on the [0, 1]
+scale): ``low_threshold=50/2040, high_threshold=100/2040`` (``SPEED_EDGE``).
 
 Usage::
 
@@ -56,6 +61,9 @@ from typing import Callable, Dict, List, Optional, Tuple
 import numpy as np
 
 CONDITIONS = ("clean", "noise", "blur", "blur+noise")
+#: Edge hysteresis thresholds of the speed benchmark: those of OpenCV's
+#: HOUGH_GRADIENT with param1=100 (Canny 50/100 on 0..255 with a gain-8 Sobel).
+SPEED_EDGE = dict(low_threshold=50.0 / 2040.0, high_threshold=100.0 / 2040.0)
 
 
 # --------------------------------------------------------------------------- scenes
@@ -218,8 +226,8 @@ def _speed_worker(method: str, repeat: int, threads: int) -> None:
         x = torch.from_numpy(frames)[:, None]
 
         def run() -> int:
-            with torch.no_grad():
-                return int(hough_circles(x, (15, 35), max_circles=8).valid.sum())
+            with torch.inference_mode():
+                return int(hough_circles(x, (15, 35), max_circles=8, **SPEED_EDGE).valid.sum())
         per = 8
     elif method.startswith("cv2"):
         alt = method.endswith("ALT")

@@ -124,9 +124,71 @@ def canny_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
     return cases
 
 
+def hough_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    import cv2
+
+    from e2h_torch import hough_circles
+
+    b = frames.shape[0]
+    grey = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames])
+    g8 = torch.from_numpy(grey)[:, None].contiguous().to(device)
+    # The same edge thresholds as cv2.HoughCircles(param1=100): Canny(50, 100) on 0..255.
+    lo, hi = 50 / 2040, 100 / 2040
+
+    def ours():
+        with torch.inference_mode():
+            return hough_circles(g8, (15, 35), max_circles=8, low_threshold=lo, high_threshold=hi)
+
+    cases = [Case("hough", "e2h hough_circles r 15-35", True, b, ours)]
+    if device.type == "cpu":
+        blurred = [cv2.GaussianBlur(g, (0, 0), 1.0) for g in grey]
+        cases += [
+            Case("hough", "cv2.HoughCircles GRADIENT", False, b, lambda: [cv2.HoughCircles(
+                g, cv2.HOUGH_GRADIENT, 1, 15, param1=100, param2=15, minRadius=15, maxRadius=35) for g in blurred]),
+            Case("hough", "cv2.HoughCircles GRADIENT_ALT", False, b, lambda: [cv2.HoughCircles(
+                g, cv2.HOUGH_GRADIENT_ALT, 1.5, 15, param1=300, param2=0.8, minRadius=15, maxRadius=35)
+                for g in blurred]),
+        ]
+        if b == 1:
+            def skimage_run():
+                from skimage.feature import canny as sk_canny
+                from skimage.transform import hough_circle, hough_circle_peaks
+
+                e = sk_canny(grey[0].astype(np.float64) / 255.0, sigma=1.0, low_threshold=0.05, high_threshold=0.1)
+                radii = np.arange(15, 36)
+                return hough_circle_peaks(hough_circle(e, radii), radii, total_num_peaks=8)
+
+            cases.append(Case("hough", "skimage canny+hough_circle", False, b, skimage_run))
+    return cases
+
+
+def detector_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from accuracy_tracker import cv2_hough, cv2_moments
+
+    from e2h_torch.config import load_config
+    from e2h_torch.fiducial import FiducialDetector
+
+    b = frames.shape[0]
+    det = FiducialDetector.from_config(load_config()).to(device).eval()
+    x = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous().to(device)
+
+    def ours():
+        with torch.inference_mode():
+            return det(x)
+
+    cases = [Case("detector", "e2h FiducialDetector", True, b, ours)]
+    if device.type == "cpu":
+        cases += [Case("detector", "cv2 median+HSV+HoughCircles", False, b, lambda: cv2_hough(frames, 15, 35)),
+                  Case("detector", "cv2 HSV+contour moments", False, b, lambda: cv2_moments(frames, 15, 35))]
+    return cases
+
+
 STAGES: Dict[str, Callable[[np.ndarray, torch.device], List[Case]]] = {
     "median": median_cases,
     "canny": canny_cases,
+    "hough": hough_cases,
+    "detector": detector_cases,
 }
 
 # Cases whose peak memory --memory measures, as code run in a subprocess.
@@ -134,12 +196,20 @@ MEMORY_SNIPPETS = {
     "e2h hybrid_median_blur k=5 uint8": "from e2h_torch import hybrid_median_blur as f; x = X8; run = lambda: f(x, 5)",
     "e2h hybrid_median_blur k=5 float32": "from e2h_torch import hybrid_median_blur as f; x = X8.float() / 255; run = lambda: f(x, 5)",
     "cv2.medianBlur 5 uint8": "import cv2; fr = X8.permute(0, 2, 3, 1).contiguous().numpy(); run = lambda: [cv2.medianBlur(a, 5) for a in fr]",
+    "e2h hough_circles r 15-35": ("from e2h_torch import hough_circles; from e2h_torch.colour import rgb_to_grey; "
+                                  "x = (rgb_to_grey(X8) * 255).round().to(torch.uint8); "
+                                  "run = lambda: hough_circles(x, (15, 35), low_threshold=50 / 2040, high_threshold=100 / 2040)"),
+    "e2h FiducialDetector": ("from e2h_torch.fiducial import FiducialDetector; det = FiducialDetector().eval(); x = X8; "
+                             "run = lambda: det(x)"),
 }
 
 _MEMORY_CHILD = r"""
 import sys, torch
 B = int(sys.argv[1])
-X8 = torch.randint(0, 256, (B, 3, 720, 1280), dtype=torch.uint8)
+sys.path.insert(0, {tools!r})
+from bench import make_frames
+torch.set_grad_enabled(False)
+X8 = torch.from_numpy(make_frames(B)).permute(0, 3, 1, 2).contiguous()
 {snippet}
 def rss_kb(field):
     for line in open('/proc/self/status'):
@@ -152,8 +222,8 @@ with open('/proc/self/clear_refs', 'w') as fh:
 before = rss_kb('VmRSS')
 out = run()
 peak = rss_kb('VmHWM')
-out_bytes = sum(o.numel() * o.element_size() if hasattr(o, 'numel') else o.nbytes
-                for o in (out if isinstance(out, (list, tuple)) else [out]))
+outs = out if isinstance(out, (list, tuple)) else [out]
+out_bytes = sum(o.numel() * o.element_size() if hasattr(o, 'numel') else getattr(o, 'nbytes', 0) for o in outs)
 print((peak - before) * 1024 - out_bytes, x_bytes)
 """
 
@@ -162,7 +232,7 @@ def measure_memory(name: str, batch: int) -> Optional[Dict[str, float]]:
     snippet = MEMORY_SNIPPETS.get(name)
     if snippet is None:
         return None
-    code = _MEMORY_CHILD.replace("{snippet}", snippet)
+    code = _MEMORY_CHILD.replace("{snippet}", snippet).replace("{tools!r}", repr(os.path.dirname(os.path.abspath(__file__))))
     res = subprocess.run([sys.executable, "-c", code, str(batch)], capture_output=True, text=True)
     if res.returncode != 0:
         return {"error": res.stderr.strip().splitlines()[-1] if res.stderr else "failed"}
