@@ -233,7 +233,10 @@ def measure_memory(name: str, batch: int) -> Optional[Dict[str, float]]:
     if snippet is None:
         return None
     code = _MEMORY_CHILD.replace("{snippet}", snippet).replace("{tools!r}", repr(os.path.dirname(os.path.abspath(__file__))))
-    res = subprocess.run([sys.executable, "-c", code, str(batch)], capture_output=True, text=True)
+    # A fixed mmap threshold makes glibc return large blocks to the OS when freed,
+    # so the peak RSS of the measured call counts memory the warm-up call had freed.
+    env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", MALLOC_TRIM_THRESHOLD_="0")
+    res = subprocess.run([sys.executable, "-c", code, str(batch)], capture_output=True, text=True, env=env)
     if res.returncode != 0:
         return {"error": res.stderr.strip().splitlines()[-1] if res.stderr else "failed"}
     extra, x_bytes = (float(v) for v in res.stdout.split())
