@@ -110,21 +110,25 @@ def _device(name: str) -> torch.device:
     return dev
 
 
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    """--config and --device, the same for every subcommand."""
+    p.add_argument("--config", default=None, help="YAML config overriding configs/default.yaml values")
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, mps ...")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="e2h-torch", description="Eye-to-hand camera pose drift detection and correction.")
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="generate runs with camera offsets and a bump, track, correct, report")
     d.add_argument("--out", default="e2h_demo", help="output folder (created if missing)")
-    d.add_argument("--config", default=None, help="YAML config overriding configs/default.yaml values")
-    d.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    add_common_arguments(d)
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--quick", action="store_true", help="640x360 frames, for a fast check")
     d.set_defaults(func=cmd_demo)
     t = sub.add_parser("track", help="track the red/blue fiducial through a video, write DIR/tracks.csv")
     t.add_argument("video", help="video file")
     t.add_argument("--out", required=True, help="output folder (created if missing)")
-    t.add_argument("--config", default=None, help="YAML config overriding configs/default.yaml values")
-    t.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, mps ...")
+    add_common_arguments(t)
     t.add_argument("--batch-size", type=int, default=None, help="frames per batch (default: config video.batch_size)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_track)
@@ -140,8 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="current frame = reference frame + OFFSET (default: estimated from the motion)")
     c.add_argument("--size", default=None,
                    help="image WIDTHxHEIGHT for the rotation centre (default: from a video input, else config)")
-    c.add_argument("--config", default=None, help="YAML config overriding configs/default.yaml values")
-    c.add_argument("--device", default="cpu", help="torch device: cpu, cuda, mps ...")
+    add_common_arguments(c)
     c.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     c.set_defaults(func=cmd_correct)
     from .archive import add_parser as add_archive_parser
