@@ -17,12 +17,15 @@ from .edges import Canny, EdgeFeatures, canny, edge_features, hysteresis, non_ma
 from .filters import HybridMedianBlur, hybrid_median_blur
 from .fiducial import ColourSegmenter, FiducialDetector, FiducialResult
 from .hough import CircleHough, HoughResult, hough_circles, hough_circles_from_gradients
+from .pipeline import CameraCorrection, CorrectionOutput
 from .pose import (PoseResult, ReferencePose, apply_rigid, correct_points, estimate_offset, pose_errors,
                    rigid_from_pairs, warp_frames)
 from .report import CorrectionReport, run_correction
 from .tracking import Track, track_video
 
 __all__ = [
+    "CameraCorrection",
+    "CorrectionOutput",
     "CameraChange",
     "CorrectionReport",
     "OnlineChangeDetector",

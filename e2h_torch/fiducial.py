@@ -295,5 +295,10 @@ class FiducialDetector(nn.Module):
         found = found.view(t, 2)
         sc = torch.where(found.view(-1), best_score, torch.zeros_like(best_score)).view(t, 2)
         red, blue = best[:, 0, :2], best[:, 1, :2]
-        theta = torch.rad2deg(torch.atan2(red[:, 1] - blue[:, 1], red[:, 0] - blue[:, 0]))
+        # atan2 of safe values, then NaN where a disk is missing: NaN must not
+        # enter atan2, or its backward turns the masked zero gradient into NaN.
+        both = found.all(dim=1)
+        d = torch.where(both[:, None], red - blue, torch.ones_like(red))
+        theta = torch.rad2deg(torch.atan2(d[:, 1], d[:, 0]))
+        theta = torch.where(both, theta, torch.full_like(theta, float("nan")))
         return FiducialResult(red, blue, best[:, :, 2], theta, found, sc)
