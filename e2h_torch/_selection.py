@@ -109,6 +109,13 @@ def median_program(n: int) -> Tuple[Program, int]:
     return _PROGRAM_CACHE[n]
 
 
+# Programs of the arms of kernel sizes 3, 5, 7 and 9, built at import: under
+# torch.compile, a lookup that misses (and then fills the cache) would install a
+# guard that fails on the next call, i.e. one needless recompilation.
+for _n in (5, 9, 13, 17):
+    median_program(_n)
+del _n
+
 _ALLOC_CACHE: Dict[Tuple[Program, int, int], Tuple[Tuple[Tuple[bool, int, int, int], ...], int, int]] = {}
 
 
@@ -166,6 +173,14 @@ def run_program(program: Program, output: int, inputs: Sequence[torch.Tensor],
     n = len(inputs)
     if not program:
         return inputs[output]
+    if buffers is None and torch.compiler.is_compiling():
+        # Traced: no register allocation (the compiler plans memory; looking up
+        # _ALLOC_CACHE would also install a dict guard that the first call's
+        # insertion invalidates, i.e. a recompile). Same ops in the same order.
+        values = list(inputs)
+        for op, a, b in program:
+            values.append(torch.minimum(values[a], values[b]) if op == "min" else torch.maximum(values[a], values[b]))
+        return values[output]
     steps, n_slots, out_slot = _allocate(program, output, n)
     if buffers is None:
         regs: List[Optional[torch.Tensor]] = [None] * n_slots

@@ -244,6 +244,7 @@ def _nms_padded(p: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor, scratch: _S
 
 
 @functools.lru_cache(maxsize=None)
+@torch.compiler.assume_constant_result  # a Python float of Python arguments: torch.compile embeds it (no graph break)
 def _dtype_constant(value: float, dtype: torch.dtype) -> float:
     """``value`` rounded to ``dtype``: compared with a tensor, it then means the same whatever the output dtype."""
     return torch.tensor(value, dtype=dtype).item()
@@ -462,6 +463,12 @@ def edge_features(
     return EdgeFeatures(*f)
 
 
+@torch.compiler.assume_constant_result  # Python floats of a Python float: torch.compile embeds them (no graph break)
+def _gaussian_taps(sigma: float) -> List[float]:
+    """:func:`gaussian_kernel1d` (float64) as a list of Python floats."""
+    return gaussian_kernel1d(sigma, dtype=torch.float64).tolist()
+
+
 #: Elements of one strip of :func:`_edge_features` on CPU per intra-op thread: its ten buffers stay
 #: in (about) L2 cache, and strips are large enough that the per-operation overhead stays moderate.
 _STRIP_ELEMENTS = 1 << 16
@@ -499,7 +506,7 @@ def _edge_features(input: torch.Tensor, low: float, high: float, sigma: float, r
     dtype = torch.float32 if x.dtype == torch.uint8 else x.dtype
     b, _, h, w = x.shape
     device = x.device
-    taps = gaussian_kernel1d(sigma, dtype=torch.float64).tolist() if sigma > 0 else None
+    taps = _gaussian_taps(sigma) if sigma > 0 else None
     pad = len(taps) // 2 + 1 if taps else 1  # the blur's radius plus Sobel's 1
     differentiable = torch.is_grad_enabled() and x.requires_grad
 
@@ -528,8 +535,12 @@ def _edge_features(input: torch.Tensor, low: float, high: float, sigma: float, r
         low_sq, high_sq = _dtype_constant((low / scale) ** 2, dtype), _dtype_constant((high / scale) ** 2, dtype)
 
     if strip_elements is None:
-        # each thread's share of an op stays about the same (ops split across intra-op threads)
-        strip_elements = _STRIP_ELEMENTS * torch.get_num_threads() if device.type == "cpu" else 0
+        # each thread's share of an op stays about the same (ops split across intra-op threads);
+        # under torch.compile one strip (the compiler fuses and plans memory itself; no unrolled strip loop)
+        if device.type != "cpu" or torch.compiler.is_compiling():
+            strip_elements = 0
+        else:
+            strip_elements = _STRIP_ELEMENTS * torch.get_num_threads()
     if strip_elements > 0:
         group, rows = 1, max(1, min(h, strip_elements // (w + 2)))
     else:  # one strip: the whole batch
@@ -554,7 +565,10 @@ def _edge_features(input: torch.Tensor, low: float, high: float, sigma: float, r
                 sq[:, 0].zero_()
             if yb == y1:
                 sq[:, -1].zero_()
-            torch.mul(sx, sx, out=sq[:, top:top + yb - ya, 1:-1]).addcmul_(sy, sy)
+            if torch.compiler.is_compiling():  # dynamo does not trace a non-contiguous out= (graph break in the loop)
+                sq[:, top:top + yb - ya, 1:-1] = torch.mul(sx, sx).addcmul_(sy, sy)
+            else:
+                torch.mul(sx, sx, out=sq[:, top:top + yb - ya, 1:-1]).addcmul_(sy, sy)
             sxc, syc = sx[:, y0 - ya:y1 - ya], sy[:, y0 - ya:y1 - ya]
             if gx is not None:
                 _mul_into(sxc, scale, gx[images, 0, y0:y1], scratch)
@@ -622,7 +636,10 @@ def _strip_sobel(src: torch.Tensor, taps: Optional[List[float]], ya: int, yb: in
     if not rows.is_floating_point():
         rows = scratch.get("A", n, hi - lo + k - 1, wq).copy_(rows)
     p = scratch.get("C", n, kb - ka, w + 2)
-    _blur_padded(rows, taps, scratch.get("B", n, hi - lo, wq), p[:, lo - ka:hi - ka])
+    if torch.compiler.is_compiling():  # p[:, a:b] is a non-contiguous out= for n > 1, which dynamo does not trace
+        p[:, lo - ka:hi - ka] = _blur_padded(rows, taps)
+    else:
+        _blur_padded(rows, taps, scratch.get("B", n, hi - lo, wq), p[:, lo - ka:hi - ka])
     _replicate_edges(p, ka < lo, kb > hi)
     return _sobel_sums(p, scratch, ("A", "B", "D", "E"))
 

@@ -99,6 +99,11 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
     b, c, h, w = input.shape
     if b == 0:
         return input.clone()
+    if input.dtype == torch.uint8 and torch.compiler.is_compiling():
+        # Inductor's CPU code for uint8 min/max is not vectorised (~60x slower than
+        # eager at 720x1280); float32 holds every uint8 value exactly, and min/max
+        # only select, so the result is the same.
+        return hybrid_median_blur(input.to(torch.float32), k).to(torch.uint8)
     r = k // 2
     planes = input.reshape(b * c, h, w)
     padded = _replicate_pad(planes, r)
@@ -107,7 +112,16 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
 
     n_arm = len(plus_offsets)
     n_planes = b * c
-    per, rows = _tiles(n_planes, h, w, tile_elements)
+    compiling = torch.compiler.is_compiling()
+    if compiling:
+        # Under torch.compile: one tile of plain ops. Inductor fuses the whole
+        # selection network into one loop nest (no intermediates in memory),
+        # whereas the out= buffers and Python tile loop of the eager fast path
+        # would be traced as hundreds of in-place copies into views (slower
+        # than eager). Same min/max operations on each element: same result.
+        per, rows = n_planes, h
+    else:
+        per, rows = _tiles(n_planes, h, w, tile_elements)
     tiles = [(p0, min(n_planes, p0 + per), y0, min(h, y0 + rows))
              for p0 in range(0, n_planes, per) for y0 in range(0, h, rows)]
 
@@ -115,8 +129,8 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
         p0, p1, y0, y1 = tile
         return [padded[p0:p1, y0 + r + dy : y1 + r + dy, r + dx : r + dx + w] for dy, dx in offsets]
 
-    if torch.is_grad_enabled() and input.requires_grad:
-        # Differentiable path: plain ops (autograd records them), tiles joined.
+    if compiling or (torch.is_grad_enabled() and input.requires_grad):
+        # Differentiable (or compiled) path: plain ops (autograd records them), tiles joined.
         def run(tile: Tuple[int, int, int, int]) -> torch.Tensor:
             plus = run_program(program, output, views(tile, plus_offsets))
             cross = run_program(program, output, views(tile, cross_offsets))
