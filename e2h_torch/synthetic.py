@@ -204,3 +204,31 @@ def fiducial_frame(
     img = composite(img, disk_coverage(height, width, blue[0], blue[1], radius), (0.10, 0.20, 0.80))
     img = img * 255.0 + noise_sigma * torch.randn(img.shape, generator=g, dtype=torch.float64)
     return img.round().clamp(0, 255).to(torch.uint8)
+
+
+def _inside(y: int, x: int, size: int) -> bool:
+    return 0 <= y < size and 0 <= x < size
+
+
+def spiral_mask(size: int = 61) -> Tuple["np.ndarray", Tuple[int, int]]:
+    """Square spiral one pixel wide, with one-pixel gaps between its turns.
+
+    Traced like a turtle from the top-left corner inwards, turning right when the
+    next step would leave the image or come next to an earlier turn. Returns
+    ``(mask, inner_end)`` with ``inner_end`` the (y, x) where the walk stopped.
+    """
+    import numpy as np
+
+    m = np.zeros((size, size), dtype=bool)
+    dirs = [(0, 1), (1, 0), (0, -1), (-1, 0)]
+    y = x = d = turns = 0
+    m[0, 0] = True
+    while turns < 2:
+        dy, dx = dirs[d]
+        ny, nx, ay, ax = y + dy, x + dx, y + 2 * dy, x + 2 * dx
+        if _inside(ny, nx, size) and not m[ny, nx] and not (_inside(ay, ax, size) and m[ay, ax]):
+            y, x, turns = ny, nx, 0
+            m[y, x] = True
+        else:
+            d, turns = (d + 1) % 4, turns + 1
+    return m, (y, x)

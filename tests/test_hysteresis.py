@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from e2h_torch.synthetic import spiral_mask
 from e2h_torch._hysteresis import _hysteresis_torch, hysteresis
 
 BACKENDS = ("torch", "opencv")
@@ -42,29 +43,6 @@ def random_masks(b: int, h: int, w: int, density: float, strong_fraction: float,
     weak = torch.rand(b, 1, h, w, generator=g) < density
     strong = weak & (torch.rand(b, 1, h, w, generator=g) < strong_fraction)
     return weak, strong
-
-
-def spiral_mask(size: int = 61):
-    """Square spiral one pixel wide, with one-pixel gaps between its turns.
-
-    Traced like a turtle from the top-left corner inwards, turning right when the
-    next step would leave the image or come next to an earlier turn. Returns
-    ``(mask, inner_end)`` with ``inner_end`` the (y, x) where the walk stopped.
-    """
-    m = np.zeros((size, size), dtype=bool)
-    dirs = [(0, 1), (1, 0), (0, -1), (-1, 0)]
-    y = x = d = turns = 0
-    m[0, 0] = True
-    inside = lambda yy, xx: 0 <= yy < size and 0 <= xx < size  # noqa: E731
-    while turns < 2:
-        dy, dx = dirs[d]
-        ny, nx, ay, ax = y + dy, x + dx, y + 2 * dy, x + 2 * dx
-        if inside(ny, nx) and not m[ny, nx] and not (inside(ay, ax) and m[ay, ax]):
-            y, x, turns = ny, nx, 0
-            m[y, x] = True
-        else:
-            d, turns = (d + 1) % 4, turns + 1
-    return m, (y, x)
 
 
 def geodesic_distances(m: np.ndarray, start) -> np.ndarray:

@@ -124,6 +124,30 @@ def canny_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
     return cases
 
 
+def hysteresis_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    """Hysteresis on 720p Canny candidates plus a 45k-pixel spiral seeded at its inner end."""
+    import cv2
+
+    from e2h_torch import canny, hysteresis
+    from e2h_torch.synthetic import spiral_mask
+
+    b = frames.shape[0]
+    grey = torch.from_numpy(np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]))[:, None]
+    _, cand = canny(grey, 50 / 2040, 100 / 2040, sigma=1.0, hysteresis=False)
+    spiral, (ey, ex) = spiral_mask(300)
+    weak = cand.clone()
+    weak[:, 0, 400:700, 50:350] |= torch.from_numpy(spiral)
+    strong = torch.zeros_like(weak)
+    strong[:, 0, 400 + ey, 50 + ex] = True
+    weak, strong = weak.to(device), strong.to(device)
+    cases = []
+    backends = ("opencv", "torch") if device.type == "cpu" else ("torch",)
+    for be in backends:
+        cases.append(Case("hysteresis", f"e2h hysteresis backend={be} (+spiral)", True, b,
+                          lambda be=be: hysteresis(weak, strong, backend=be)))
+    return cases
+
+
 def hough_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
     import cv2
 
@@ -187,6 +211,7 @@ def detector_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
 STAGES: Dict[str, Callable[[np.ndarray, torch.device], List[Case]]] = {
     "median": median_cases,
     "canny": canny_cases,
+    "hysteresis": hysteresis_cases,
     "hough": hough_cases,
     "detector": detector_cases,
 }
