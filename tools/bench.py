@@ -38,6 +38,7 @@ class Case:
     batch: int
     run: Callable[[], object]
     note: str = ""
+    frames: Optional[int] = None  # frames one call processes (default: batch)
     ms_per_frame: float = float("nan")
     extra: Dict[str, float] = field(default_factory=dict)
 
@@ -208,12 +209,55 @@ def detector_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
     return cases
 
 
+def decode_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    """Decoding an H.264 720p video of the frames (reported apart from the processing)."""
+    import tempfile
+
+    from e2h_torch.io import VideoReader, write_video
+
+    b = frames.shape[0]
+    path = os.path.join(tempfile.mkdtemp(), "bench.mp4")
+    write_video(path, torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous(), fps=25, crf=18)
+
+    def decode(backend: str):
+        with VideoReader(path, chunk_size=b, backend=backend) as r:
+            return [c.frames for c in r]
+
+    return [Case("decode", f"decode H.264 ({be})", True, b, lambda be=be: decode(be)) for be in ("pyav", "opencv")]
+
+
+def pose_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    """ReferencePose on a whole run (1000 frames, from ground truth), per frame."""
+    from e2h_torch.pose import ReferencePose
+    from e2h_torch.simulation import RunConfig, ground_truth
+    from e2h_torch.tracking import Track
+
+    def track(cfg: RunConfig) -> Track:
+        t = ground_truth(cfg)
+        n = len(t["frame"])
+        g = torch.Generator().manual_seed(cfg.seed)
+        noise = lambda: 0.02 * torch.randn(n, 2, generator=g, dtype=torch.float64)  # noqa: E731
+        red = torch.stack([t["x_red"], t["y_red"]], 1) + noise()
+        blue = torch.stack([t["x_blue"], t["y_blue"]], 1) + noise()
+        return Track(t["frame"], t["time_s"], red, blue, torch.stack([t["r_red"], t["r_blue"]], 1), t["theta_deg"],
+                     torch.ones(n, 2, dtype=torch.bool), torch.ones(n, 2, dtype=torch.float64))
+
+    base = RunConfig(program="shift_rotate", duration_s=40.0)
+    ref = track(base)
+    cur = track(RunConfig(program="shift_rotate", duration_s=40.0, camera=(0.3, 4.0, -2.0), bump_frame=500, seed=5))
+    pose = ReferencePose(ref, (720, 1280), offset=0).to(device)
+    n = len(cur)
+    return [Case("pose", f"e2h ReferencePose, {n}-frame run", True, frames.shape[0], lambda: pose(cur), frames=n)]
+
+
 STAGES: Dict[str, Callable[[np.ndarray, torch.device], List[Case]]] = {
     "median": median_cases,
     "canny": canny_cases,
     "hysteresis": hysteresis_cases,
     "hough": hough_cases,
     "detector": detector_cases,
+    "decode": decode_cases,
+    "pose": pose_cases,
 }
 
 # Cases whose peak memory --memory measures, as code run in a subprocess.
@@ -299,7 +343,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         frames = make_frames(b)
         for s in stages:
             for case in STAGES[s](frames, device):
-                case.ms_per_frame = timed(case.run, args.repeat, device) / b
+                case.ms_per_frame = timed(case.run, args.repeat, device) / (case.frames or b)
                 results.append(case)
     if args.memory:
         bmax = max(batches)
