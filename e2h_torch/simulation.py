@@ -398,3 +398,26 @@ def write_run(cfg: RunConfig, out, name: str, *, codec: str = "libx264", crf: in
     tmp.write_text(text)
     tmp.replace(out / f"{name}.yaml")
     return video
+
+
+def measured_track(cfg: RunConfig, seed: int = 0, noise: float = 0.02, source: str = "") -> "Track":
+    """The run's true disk centres as a :class:`~e2h_torch.tracking.Track`, plus Gaussian noise.
+
+    A stand-in for tracking the rendered video (the tracker's centre error is
+    about 0.02 px RMS), for tests and benchmarks of the pose stage.
+
+    Args:
+        cfg: the run.
+        seed: seed of the noise.
+        noise: standard deviation of the noise on each coordinate, px.
+        source: the track's name (default ``"<program>-<seed>"``).
+    """
+    from .calibration import Calibration
+    from .pose import track_from_columns
+
+    gt = ground_truth(cfg)
+    g = torch.Generator().manual_seed(seed)
+    cols = dict(gt)
+    for k in ("x_red", "y_red", "x_blue", "y_blue"):
+        cols[k] = gt[k] + noise * torch.randn(gt[k].shape, generator=g, dtype=torch.float64)
+    return track_from_columns(cols, calibration=Calibration(cfg.um_per_px), source=source or f"{cfg.program}-{seed}")

@@ -9,19 +9,14 @@ import pytest
 import torch
 
 from e2h_torch.changes import OnlineChangeDetector, detect_changes, noise_scales, robust_noise, segment_index
-from e2h_torch.pose import ReferencePose, track_from_columns
-from e2h_torch.simulation import RunConfig, ground_truth
+from e2h_torch.pose import ReferencePose
+from e2h_torch.simulation import RunConfig, measured_track
 
 H, W = 720, 1280
 
 
 def tracks(cfg: RunConfig, seed: int, noise: float = 0.02):
-    gt = ground_truth(cfg)
-    g = torch.Generator().manual_seed(seed)
-    cols = dict(gt)
-    for k in ("x_red", "y_red", "x_blue", "y_blue"):
-        cols[k] = gt[k] + noise * torch.randn(gt[k].shape, generator=g, dtype=torch.float64)
-    return track_from_columns(cols)
+    return measured_track(cfg, seed, noise)
 
 
 def measured(program: str, seed: int, **cur):

@@ -10,9 +10,9 @@ import torch
 
 from e2h_torch.cli import main
 from e2h_torch.io import read_csv
-from e2h_torch.pose import ReferencePose, read_tracks_csv, track_from_columns
+from e2h_torch.pose import ReferencePose, read_tracks_csv
 from e2h_torch.report import error_table, markdown_table, run_correction, write_report
-from e2h_torch.simulation import RunConfig, ground_truth
+from e2h_torch.simulation import RunConfig, ground_truth, measured_track
 from e2h_torch.tracking import TRACK_COLUMNS
 
 SMALL = dict(height=360, width=640, um_per_px=562.5, fps=10.0, duration_s=8.0, program="shift_rotate")
@@ -21,14 +21,7 @@ FILES = ("corrected_tracks.csv", "camera.csv", "camera_changes.csv", "errors.csv
 
 
 def truth_track(cfg: RunConfig, seed: int, noise: float = 0.02):
-    from e2h_torch.calibration import Calibration
-
-    gt = ground_truth(cfg)
-    g = torch.Generator().manual_seed(seed)
-    cols = dict(gt)
-    for k in ("x_red", "y_red", "x_blue", "y_blue"):
-        cols[k] = gt[k] + noise * torch.randn(gt[k].shape, generator=g, dtype=torch.float64)
-    return track_from_columns(cols, calibration=Calibration(cfg.um_per_px), source=f"run{seed}")
+    return measured_track(cfg, seed, noise, source=f"run{seed}")
 
 
 @pytest.fixture(scope="module")

@@ -229,18 +229,10 @@ def decode_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
 def pose_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
     """ReferencePose on a whole run (1000 frames, from ground truth), per frame."""
     from e2h_torch.pose import ReferencePose
-    from e2h_torch.simulation import RunConfig, ground_truth
-    from e2h_torch.tracking import Track
+    from e2h_torch.simulation import RunConfig, measured_track
 
-    def track(cfg: RunConfig) -> Track:
-        t = ground_truth(cfg)
-        n = len(t["frame"])
-        g = torch.Generator().manual_seed(cfg.seed)
-        noise = lambda: 0.02 * torch.randn(n, 2, generator=g, dtype=torch.float64)  # noqa: E731
-        red = torch.stack([t["x_red"], t["y_red"]], 1) + noise()
-        blue = torch.stack([t["x_blue"], t["y_blue"]], 1) + noise()
-        return Track(t["frame"], t["time_s"], red, blue, torch.stack([t["r_red"], t["r_blue"]], 1), t["theta_deg"],
-                     torch.ones(n, 2, dtype=torch.bool), torch.ones(n, 2, dtype=torch.float64))
+    def track(cfg: RunConfig):
+        return measured_track(cfg, cfg.seed)
 
     base = RunConfig(program="shift_rotate", duration_s=40.0)
     ref = track(base)
