@@ -49,11 +49,14 @@ def rgb_to_grey(input: torch.Tensor) -> torch.Tensor:
     return BT601_WEIGHTS[0] * r + BT601_WEIGHTS[1] * g + BT601_WEIGHTS[2] * b
 
 
+#: The ``eps`` of :func:`chromaticity`.
+_CHROMA_EPS = 1e-3
+
 #: Which chromaticity channel each target colour is, and the two it must beat.
 _COLOUR_CHANNELS = {"red": (0, (1, 2)), "blue": (2, (0, 1))}
 
 
-def chromaticity(input: torch.Tensor, eps: float = 1e-3) -> Tuple[torch.Tensor, torch.Tensor]:
+def chromaticity(input: torch.Tensor, eps: float = _CHROMA_EPS) -> Tuple[torch.Tensor, torch.Tensor]:
     """Normalised RGB: each channel divided by R + G + B.
 
     Chromaticity does not change when the illumination's intensity does (a
@@ -110,10 +113,20 @@ def colour_evidence(
     for name, v in (("threshold", threshold), ("softness", softness), ("min_brightness", min_brightness)):
         if not isinstance(v, torch.Tensor):
             check_number(v, name, minimum=0.0, strict=name != "threshold")
-    chroma, brightness = chromaticity(input)
+    check_image(input, "input", dtypes=IMAGE_DTYPES, channels=(3,))
+    x = to_float_image(input)
+    return _evidence(x, x.sum(dim=1, keepdim=True), colour, threshold, softness, min_brightness)
+
+
+def _evidence(x: torch.Tensor, total: torch.Tensor, colour: str, threshold, softness, min_brightness) -> torch.Tensor:
+    """:func:`colour_evidence` of float RGB ``x`` (B, 3, H, W) with ``total = R + G + B`` (B, 1, H, W).
+
+    The chromaticity excess ``(c_own + e/3) / (s + e) - (c_other + e/3) / (s + e)``
+    is ``(c_own - c_other) / (s + e)``: one division, no (B, 3, H, W) chromaticity.
+    """
     own, others = _COLOUR_CHANNELS[colour]
-    excess = chroma[:, own : own + 1] - torch.maximum(chroma[:, others[0] : others[0] + 1],
-                                                      chroma[:, others[1] : others[1] + 1])
+    rival = torch.maximum(x[:, others[0] : others[0] + 1], x[:, others[1] : others[1] + 1])
+    excess = (x[:, own : own + 1] - rival) / (total + _CHROMA_EPS)
     ink = torch.sigmoid((excess - threshold) / softness)
-    lit = torch.sigmoid((brightness - min_brightness) / (min_brightness / 4))
+    lit = torch.sigmoid((total / 3 - min_brightness) / (min_brightness / 4))
     return ink * lit

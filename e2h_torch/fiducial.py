@@ -2,24 +2,27 @@
 
 :class:`FiducialDetector` turns frames (T, 3, H, W) into the target's pose:
 
-1. hybrid median filter (uint8 stays uint8);
+1. *coarse*: the frames area-averaged by ``downsample`` (uint8 stays uint8),
+   then the hybrid median filter at that resolution (a quarter of the work
+   at downsample 2);
 2. colour evidence of red and blue ink (:func:`~e2h_torch.colour.colour_evidence`,
    chromaticity based, so intensity changes of the light do not move it);
-3. *coarse*: Canny edges of each evidence map and the two-stage circular
-   Hough transform (``polarity="bright"``: the ink is the bright side), on
-   frames downsampled by ``downsample`` (area average); per frame and colour,
-   the best-scoring circle is the disk, if its score (about the visible
-   fraction of its perimeter) reaches ``min_score``;
+3. Canny edges of each evidence map and the two-stage circular Hough
+   transform (``polarity="bright"``: the ink is the bright side); per frame
+   and colour, the best-scoring circle is the disk, if its score (about the
+   visible fraction of its perimeter) reaches ``min_score``;
 4. *fine*: a crop around each coarse circle at full resolution, batched over
-   all frames and both colours; Canny edges of the crop's luma (``refine_on=
+   all frames and both colours, hybrid-median filtered with a margin of the
+   filter's radius (so it equals the crop of the full-resolution filtered
+   frame, replicate border included); Canny edges of the crop's luma (``refine_on=
    "luma"``, the sharpest signal: chroma is subsampled by video codecs) or of
    its colour evidence (``"colour"``), and a Hough transform restricted to
    radii within ``fine_radius_margin`` of the coarse radius whose least-squares
    circle fit gives the sub-pixel centre and radius;
 5. ``theta_deg = atan2(y_red - y_blue, x_red - x_blue)`` in degrees.
 
-``coarse_to_fine=False`` runs step 3 at full resolution (``downsample`` is
-ignored); step 4 is the same. Missing disks have NaN coordinates, radius and
+``coarse_to_fine=False`` runs steps 1-3 at full resolution (``downsample`` is
+ignored; the filter runs once on the whole frame); step 4 is the same. Missing disks have NaN coordinates, radius and
 score 0 and ``found`` False; ``theta_deg`` is NaN unless both are found.
 
 Conventions: x = column, y = row, pixels, the top-left pixel's centre is (0, 0).
@@ -34,7 +37,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ._checks import IMAGE_DTYPES, check_choice, check_image, check_number
-from .colour import colour_evidence, rgb_to_grey, to_float_image
+from .colour import _evidence, rgb_to_grey, to_float_image
 from .edges import edge_features
 from .filters import hybrid_median_blur
 from .hough import hough_circles_from_gradients, unit_edge_strength
@@ -94,31 +97,57 @@ class ColourSegmenter(nn.Module):
         self.register_buffer("min_brightness", torch.tensor(float(min_brightness)))
 
     def forward(self, input: torch.Tensor) -> torch.Tensor:
+        check_image(input, "input", dtypes=IMAGE_DTYPES, channels=(3,))
+        x = to_float_image(input)
+        total = x.sum(dim=1, keepdim=True)
         soft = self.log_softness.exp()
-        maps = [colour_evidence(input, c, threshold=self.threshold[i], softness=soft[i],
-                                min_brightness=float(self.min_brightness)) for i, c in enumerate(COLOURS)]
+        maps = [_evidence(x, total, c, self.threshold[i], soft[i], float(self.min_brightness))
+                for i, c in enumerate(COLOURS)]
         return torch.cat(maps, dim=1)
 
 
 def _area_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
+    """Area-average (T, C, H, W) by ``factor``; rows/columns beyond a multiple are dropped.
+
+    uint8 stays uint8 (the mean rounded half up, summed in int16/int32: a
+    quarter of the memory traffic of a float pool); float uses ``avg_pool2d``
+    (differentiable).
+    """
     if factor == 1:
         return x
     h, w = x.shape[-2:]
     x = x[..., : h - h % factor, : w - w % factor]
-    return F.avg_pool2d(x, factor)
+    if x.dtype != torch.uint8:
+        return F.avg_pool2d(x, factor)
+    n = factor * factor
+    acc_dtype = torch.int16 if 255 * n + n // 2 <= torch.iinfo(torch.int16).max else torch.int32
+    acc = x[..., 0::factor, 0::factor].to(acc_dtype)
+    for i in range(factor):
+        for j in range(factor):
+            if i or j:
+                acc.add_(x[..., i::factor, j::factor])
+    acc.add_(n // 2)
+    if n & (n - 1) == 0:  # a power of two: a shift, several times faster than an integer division
+        acc.bitwise_right_shift_(n.bit_length() - 1)
+    else:
+        acc.div_(n, rounding_mode="floor")
+    return acc.to(torch.uint8)
 
 
-def _crops(images: torch.Tensor, owner: torch.Tensor, centres: torch.Tensor, size: int) -> Tuple[torch.Tensor, torch.Tensor]:
+def _crops(images: torch.Tensor, owner: torch.Tensor, centres: torch.Tensor, size: int,
+           pad: int = 0) -> Tuple[torch.Tensor, torch.Tensor]:
     """Square crops of ``size`` around ``centres``, kept inside the image where possible.
 
     Args:
         images: (T, C, H, W).
         owner: (N,) frame index of each crop.
         centres: (N, 2) approximate centres (x, y), px (finite).
+        pad: extra pixels on every side (for a filter applied to the crop).
 
     Returns:
-        ``(crops (N, C, size, size), origins (N, 2))``: the crop's top-left
-        pixel (x0, y0) in the image; pixels beyond the border replicate it.
+        ``(crops (N, C, size + 2 pad, size + 2 pad), origins (N, 2))``: the
+        top-left pixel (x0, y0) of the inner ``size x size`` crop in the
+        image; pixels beyond the border replicate it.
     """
     t, c, h, w = images.shape
     half = size // 2
@@ -126,7 +155,7 @@ def _crops(images: torch.Tensor, owner: torch.Tensor, centres: torch.Tensor, siz
     iy = centres[:, 1].round().long() - half
     ix = ix.clamp(0, max(0, w - size)) if w >= size else ix
     iy = iy.clamp(0, max(0, h - size)) if h >= size else iy
-    ar = torch.arange(size, device=images.device)
+    ar = torch.arange(-pad, size + pad, device=images.device)
     xs = (ix[:, None] + ar).clamp(0, w - 1)  # (N, S)
     ys = (iy[:, None] + ar).clamp(0, h - 1)
     crops = images[owner[:, None, None], :, ys[:, :, None], xs[:, None, :]]  # (N, S, S, C)
@@ -234,20 +263,22 @@ class FiducialDetector(nn.Module):
         check_image(frames, "frames", dtypes=IMAGE_DTYPES, channels=(3,))
         t, _, h, w = frames.shape
         dev = frames.device
-        fdt = frames.dtype if frames.is_floating_point() and frames.dtype == torch.float64 else torch.float32
+        fdt = torch.float64 if frames.dtype == torch.float64 else torch.float32
         if t == 0:
             z2 = torch.zeros(0, 2, dtype=fdt, device=dev)
             return FiducialResult(z2, z2.clone(), z2.clone(), torch.zeros(0, dtype=fdt, device=dev),
                                   torch.zeros(0, 2, dtype=torch.bool, device=dev), z2.clone())
-        x = hybrid_median_blur(frames, self.kernel_size) if self.kernel_size else frames
-        xf = to_float_image(x, fdt)
-        if xf.dtype != fdt:
-            xf = xf.to(fdt)
+        if frames.is_floating_point() and frames.dtype != fdt:
+            frames = frames.to(fdt)
         r_min, r_max = self.radius_range
+        k = self.kernel_size
 
-        # Coarse: both colours of all frames in one batch (2T, 1, h, w).
+        # Coarse: the filter on the area-downsampled frames (a quarter of the
+        # work at downsample 2), then both colours of all frames in one batch (2T, 1, h, w).
         f = self.downsample
-        evidence = self.segmenter(_area_downsample(xf, f))  # (T, 2, h, w)
+        small = _area_downsample(frames, f)
+        small = hybrid_median_blur(small, k) if k else small
+        evidence = self.segmenter(to_float_image(small, fdt))  # (T, 2, h, w)
         ev = evidence.reshape(2 * t, 1, *evidence.shape[-2:])
         circles, score, valid = self._hough(ev, (r_min / f, r_max / f), "bright", self.low_threshold,
                                             self.high_threshold, k=2, threshold=self.min_score)
@@ -256,18 +287,26 @@ class FiducialDetector(nn.Module):
         found = valid[:, 0] & (score[:, 0] >= self.min_score)
         best_score = score[:, 0]
 
-        # Fine: full-resolution crops around the coarse circles that were found.
+        # Fine: full-resolution crops around the coarse circles that were found,
+        # filtered here: with a margin of the filter's radius, the filtered crop
+        # equals the crop of the filtered frame (replicate border included).
         idx = found.nonzero().squeeze(1)
         if idx.numel() > 0:
             m = self.fine_radius_margin
             size = 2 * int(math.ceil(r_max + m + 3 * self.sigma + 4)) + 1
             owner = idx // 2
-            src = xf if self.refine_on == "luma" else None
+            if f == 1:  # the frames were filtered at full resolution already
+                crops_rgb, origin = _crops(small, owner, best[idx, :2], size)
+            else:
+                pad = k // 2
+                crops_rgb, origin = _crops(frames, owner, best[idx, :2], size, pad)
+                if k:
+                    crops_rgb = hybrid_median_blur(crops_rgb, k)[..., pad : pad + size, pad : pad + size]
+            crops_rgb = to_float_image(crops_rgb, fdt)
             if self.refine_on == "luma":
-                crops, origin = _crops(rgb_to_grey(src), owner, best[idx, :2], size)
+                crops = rgb_to_grey(crops_rgb)
                 polarity, lo, hi = "both", self.luma_low_threshold, self.luma_high_threshold
             else:
-                crops_rgb, origin = _crops(xf, owner, best[idx, :2], size)
                 ev_crops = self.segmenter(crops_rgb)
                 colour = (idx % 2).view(-1, 1, 1, 1)
                 crops = torch.where(colour == 0, ev_crops[:, 0:1], ev_crops[:, 1:2])

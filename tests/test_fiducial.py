@@ -148,3 +148,37 @@ def test_bad_frames(bad, exc):
 def test_segmenter_bad_parameters():
     with pytest.raises(ValueError, match="red.softness"):
         ColourSegmenter(red={"threshold": 0.2, "softness": 0.0})
+
+
+@pytest.mark.parametrize("factor", [2, 3])
+def test_area_downsample_uint8_is_the_rounded_mean(factor):
+    from e2h_torch.fiducial import _area_downsample
+
+    x = torch.randint(0, 256, (2, 3, 13, 17), dtype=torch.uint8, generator=torch.Generator().manual_seed(factor))
+    out = _area_downsample(x, factor)
+    h, w = 13 // factor, 17 // factor
+    ref = torch.zeros(2, 3, h, w, dtype=torch.int64)
+    for i in range(h):
+        for j in range(w):
+            block = x[:, :, i * factor : (i + 1) * factor, j * factor : (j + 1) * factor].long()
+            n = factor * factor
+            ref[:, :, i, j] = (block.sum(dim=(2, 3)) + n // 2) // n
+    assert out.dtype == torch.uint8 and torch.equal(out.long(), ref)
+    xf = x.double() / 255
+    assert torch.allclose(_area_downsample(xf, factor), torch.nn.functional.avg_pool2d(xf[..., : h * factor, : w * factor], factor))
+
+
+@pytest.mark.parametrize("centre", [(40.2, 30.7), (3.0, 2.0), (76.0, 55.0)])
+def test_filtered_crop_equals_crop_of_filtered_frame(centre):
+    """The fine stage filters padded crops; inside the image that is exactly the filtered frame's crop."""
+    from e2h_torch.filters import hybrid_median_blur
+    from e2h_torch.fiducial import _crops
+
+    frames = torch.randint(0, 256, (2, 3, 60, 80), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
+    owner = torch.tensor([1])
+    c = torch.tensor([centre])
+    size, k = 21, 5
+    inner, origin = _crops(hybrid_median_blur(frames, k), owner, c, size)
+    padded, origin2 = _crops(frames, owner, c, size, pad=k // 2)
+    assert padded.shape[-2:] == (size + k - 1, size + k - 1) and torch.equal(origin, origin2)
+    assert torch.equal(hybrid_median_blur(padded, k)[..., k // 2 : k // 2 + size, k // 2 : k // 2 + size], inner)
