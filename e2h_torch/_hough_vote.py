@@ -84,32 +84,45 @@ def edge_points(
     with respect to ``magnitude``, ``gx`` and ``gy``.
     """
     b_, _, h, w = gx.shape
-    gxf = gx.reshape(-1)
-    gyf = gy.reshape(-1)
     flat = flat_nonzero(edges)
     hw = h * w
     batch = torch.div(flat, hw, rounding_mode="floor")
     rem = flat - batch * hw
     yi = torch.div(rem, w, rounding_mode="floor")
     xi = rem - yi * w
-    ax = gxf.index_select(0, flat)
-    ay = gyf.index_select(0, flat)
+    return points_at(magnitude.reshape(-1), gx.reshape(-1), gy.reshape(-1), flat, w, batch, flat, xi, yi, h, w,
+                     unit=unit, subpixel=subpixel)
+
+
+def points_at(mag: torch.Tensor, gxf: torch.Tensor, gyf: torch.Tensor, store: torch.Tensor, row_stride: int,
+              batch: torch.Tensor, flat: torch.Tensor, xi: torch.Tensor, yi: torch.Tensor, h: int, w: int,
+              *, unit: float = 1.0, subpixel: bool = True) -> EdgePoints:
+    """:func:`edge_points` of given edge pixels, from flattened gradient storage.
+
+    ``mag``, ``gxf``, ``gyf`` are 1-D; edge pixel ``i`` (image ``batch[i]``,
+    column ``xi[i]``, row ``yi[i]`` of an (h, w) image, grid index
+    ``flat[i]``) is at ``store[i]`` in them, its neighbours along x at
+    ``store[i] -+ 1`` and along y at ``store[i] -+ row_stride`` (a dense map:
+    ``store = flat``, ``row_stride = w``; tiles with a halo work as well).
+    """
+    ax = gxf.index_select(0, store)
+    ay = gyf.index_select(0, store)
     norm = _safe_norm(ax, ay)
     nx = ax / norm
     ny = ay / norm
     horiz = ax.abs() >= ay.abs()
-    xf = xi.to(gx.dtype)
-    yf = yi.to(gx.dtype)
-    if subpixel and flat.numel() > 0:
+    xf = xi.to(gxf.dtype)
+    yf = yi.to(gxf.dtype)
+    if subpixel and store.numel() > 0:
         # neighbours along x (horizontal case) or y; none across the border
         pos = torch.where(horiz, xi, yi)
         size = torch.where(horiz, torch.full_like(xi, w), torch.full_like(xi, h))
-        step = torch.where(horiz, torch.ones_like(xi), torch.full_like(xi, w))
+        step = torch.where(horiz, torch.ones_like(xi), torch.full_like(xi, row_stride))
         inside = (pos > 0) & (pos < size - 1)
         step = step * inside
-        lo = flat - step
-        hi = flat + step
-        floor = torch.finfo(gx.dtype).tiny ** 0.25
+        lo = store - step
+        hi = store + step
+        floor = torch.finfo(gxf.dtype).tiny ** 0.25
         lm = torch.log(_safe_norm(gxf.index_select(0, lo), gyf.index_select(0, lo)).clamp_min(floor))
         l0 = torch.log(norm.clamp_min(floor))
         lp = torch.log(_safe_norm(gxf.index_select(0, hi), gyf.index_select(0, hi)).clamp_min(floor))
@@ -124,7 +137,7 @@ def edge_points(
         off = torch.zeros_like(xf)
         xs, ys = xf, yf
     length = 1.0 / torch.maximum(nx.abs(), ny.abs()).clamp_min(0.5)
-    weight = magnitude.reshape(-1).index_select(0, flat) * length / unit
+    weight = mag.index_select(0, store) * length / unit
     return EdgePoints(batch, flat, xs, ys, nx, ny, weight, off)
 
 

@@ -5,7 +5,7 @@ light's intensity does not move; see :func:`colour_evidence`.
 """
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Sequence, Tuple
 
 import torch
 
@@ -114,19 +114,41 @@ def colour_evidence(
         if not isinstance(v, torch.Tensor):
             check_number(v, name, minimum=0.0, strict=name != "threshold")
     check_image(input, "input", dtypes=IMAGE_DTYPES, channels=(3,))
-    x = to_float_image(input)
-    return _evidence(x, x.sum(dim=1, keepdim=True), colour, threshold, softness, min_brightness)
+    return evidence_maps(input, (colour,), (threshold,), (softness,), min_brightness)
 
 
-def _evidence(x: torch.Tensor, total: torch.Tensor, colour: str, threshold, softness, min_brightness) -> torch.Tensor:
-    """:func:`colour_evidence` of float RGB ``x`` (B, 3, H, W) with ``total = R + G + B`` (B, 1, H, W).
+def evidence_maps(input: torch.Tensor, colours: Sequence[str], thresholds: Sequence, softnesses: Sequence,
+                  min_brightness: float) -> torch.Tensor:
+    """:func:`colour_evidence` of several colours at once (unchecked): (B, len(colours), H, W).
 
-    The chromaticity excess ``(c_own + e/3) / (s + e) - (c_other + e/3) / (s + e)``
-    is ``(c_own - c_other) / (s + e)``: one division, no (B, 3, H, W) chromaticity.
+    The brightness term and ``R + G + B`` are shared. The chromaticity excess
+    ``(c_own + e/3) / (s + e) - (c_other + e/3) / (s + e)`` is
+    ``(c_own - c_other) / (s + e)``: one division, no (B, 3, H, W)
+    chromaticity. uint8 input is not converted to float as a whole: sums and
+    differences of its channels are exact in int16 and the scale 1/255 is
+    folded into the constants (the same values up to float rounding).
     """
-    own, others = _COLOUR_CHANNELS[colour]
-    rival = torch.maximum(x[:, others[0] : others[0] + 1], x[:, others[1] : others[1] + 1])
-    excess = (x[:, own : own + 1] - rival) / (total + _CHROMA_EPS)
-    ink = torch.sigmoid((excess - threshold) / softness)
-    lit = torch.sigmoid((total / 3 - min_brightness) / (min_brightness / 4))
-    return ink * lit
+    if input.dtype == torch.uint8:
+        scale = 255.0
+        planes = [input[:, i : i + 1] for i in range(3)]
+        total = planes[0].to(torch.int16)
+        total += planes[1]
+        total += planes[2]
+        denom = total.to(torch.float32).add_(_CHROMA_EPS * scale)
+
+        def difference(own: int, a: int, b: int) -> torch.Tensor:
+            return planes[own].to(torch.int16).sub_(torch.maximum(planes[a], planes[b]))
+    else:
+        scale = 1.0
+        total = input.sum(dim=1, keepdim=True)
+        denom = total + _CHROMA_EPS
+
+        def difference(own: int, a: int, b: int) -> torch.Tensor:
+            return input[:, own : own + 1] - torch.maximum(input[:, a : a + 1], input[:, b : b + 1])
+    lit = torch.sigmoid((total * (1.0 / (3.0 * scale)) - min_brightness) * (4.0 / min_brightness))
+    maps = []
+    for colour, threshold, softness in zip(colours, thresholds, softnesses):
+        own, (a, b) = _COLOUR_CHANNELS[colour]
+        excess = difference(own, a, b) / denom
+        maps.append(torch.sigmoid((excess - threshold) / softness) * lit)
+    return maps[0] if len(maps) == 1 else torch.cat(maps, dim=1)

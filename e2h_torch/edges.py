@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Dict, List, NamedTuple, Optional, Tuple
+from typing import Callable, Dict, List, NamedTuple, Optional, Tuple, Union
 
 import torch
 import torch.nn as nn
@@ -474,9 +474,13 @@ def _gaussian_taps(sigma: float) -> List[float]:
 _STRIP_ELEMENTS = 1 << 16
 
 
-def _edge_features(input: torch.Tensor, low: float, high: float, sigma: float, relative: bool, link: bool,
+def _edge_features(input: torch.Tensor, low: float, high: float, sigma: float, relative: bool,
+                   link: Union[bool, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]],
                    gradients: bool = True, strip_elements: Optional[int] = None):
     """Unchecked core of :func:`edge_features` (B >= 1). ``gx``, ``gy`` are None unless ``gradients``.
+
+    ``link``: True (hysteresis), False (the candidates are the edges), or a
+    callable ``link(candidates, strong)`` whose result is returned as the edges.
 
     On CPU each image is processed in strips of rows (about
     ``strip_elements`` pixels each, plus the halo of rows that blur, Sobel
@@ -592,7 +596,7 @@ def _edge_features(input: torch.Tensor, low: float, high: float, sigma: float, r
     if relative:
         cand[:, 0] = ridge_sq > peak * (low * low)
         strong[:, 0] = ridge_sq > peak * (high * high)
-    edges = _hysteresis_run(cand, strong) if link else cand
+    edges = (link(cand, strong) if callable(link) else _hysteresis_run(cand, strong)) if link else cand
 
     if differentiable:
         magnitude = _RidgeMagnitude.apply(sx_all, sy_all, magnitude, scale)

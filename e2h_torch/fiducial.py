@@ -37,10 +37,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from ._checks import IMAGE_DTYPES, check_choice, check_image, check_number
-from .colour import _evidence, rgb_to_grey, to_float_image
+from .colour import evidence_maps, rgb_to_grey, to_float_image
 from .edges import edge_features
 from .filters import hybrid_median_blur
-from .hough import hough_circles_from_gradients, unit_edge_strength
+from .hough import hough_circles, hough_circles_from_gradients, unit_edge_strength
 
 __all__ = ["FiducialResult", "FiducialDetector", "ColourSegmenter"]
 
@@ -98,12 +98,8 @@ class ColourSegmenter(nn.Module):
 
     def forward(self, input: torch.Tensor) -> torch.Tensor:
         check_image(input, "input", dtypes=IMAGE_DTYPES, channels=(3,))
-        x = to_float_image(input)
-        total = x.sum(dim=1, keepdim=True)
         soft = self.log_softness.exp()
-        maps = [_evidence(x, total, c, self.threshold[i], soft[i], float(self.min_brightness))
-                for i, c in enumerate(COLOURS)]
-        return torch.cat(maps, dim=1)
+        return evidence_maps(input, COLOURS, self.threshold.unbind(), soft.unbind(), float(self.min_brightness))
 
 
 def _area_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
@@ -278,10 +274,13 @@ class FiducialDetector(nn.Module):
         f = self.downsample
         small = _area_downsample(frames, f)
         small = hybrid_median_blur(small, k) if k else small
-        evidence = self.segmenter(to_float_image(small, fdt))  # (T, 2, h, w)
+        evidence = self.segmenter(small if small.dtype == torch.uint8 else small.to(fdt))  # (T, 2, h, w)
         ev = evidence.reshape(2 * t, 1, *evidence.shape[-2:])
-        circles, score, valid = self._hough(ev, (r_min / f, r_max / f), "bright", self.low_threshold,
-                                            self.high_threshold, k=2, threshold=self.min_score)
+        # evidence maps are flat away from the ink: edges only on the tiles that can hold one (same result)
+        res = hough_circles(ev, (r_min / f, r_max / f), max_circles=2, threshold=self.min_score, polarity="bright",
+                            low_threshold=self.low_threshold, high_threshold=self.high_threshold, sigma=self.sigma,
+                            skip_flat=True)
+        circles, score, valid = res
         best = circles[:, 0] * f  # (2T, 3)
         best = best + torch.tensor([(f - 1) / 2, (f - 1) / 2, 0.0], dtype=best.dtype, device=dev)  # pixel centres
         found = valid[:, 0] & (score[:, 0] >= self.min_score)

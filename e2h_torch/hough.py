@@ -113,6 +113,7 @@ import torch
 from torch import nn
 
 from ._checks import FLOAT_DTYPES, IMAGE_DTYPES, check_choice, check_image, check_number, check_same_device, check_tensor
+from ._flat_tiles import tiled_edge_points
 from ._hough_peaks import accumulator_peaks, centroid3, greedy_min_distance
 from ._hough_radius import circle_support, fit_circle, gather_windows, radial_histogram_radius
 from ._hough_vote import (EdgePoints, acc_to_image, accumulator_factor, edge_points, get_edge_features, radius_samples,
@@ -277,6 +278,7 @@ def hough_circles(
     refine: str = "fit",
     radius_step: float = 0.5,
     candidate_fraction: float = 0.5,
+    skip_flat: bool = False,
 ) -> HoughResult:
     """Find circles in a batch of images.
 
@@ -300,6 +302,13 @@ def hough_circles(
         refine: ``"fit"`` or ``"centroid"`` (see the module doc).
         radius_step: vote radius spacing, <= 0.5 px.
         candidate_fraction: see :func:`hough_circles_from_gradients`.
+        skip_flat: compute the edges only on the 16 x 16 tiles whose
+            neighbourhood's range of values can give a gradient above
+            ``low_threshold`` (and their neighbours): the same result, several
+            times faster on mostly flat images such as colour-evidence maps;
+            images where most tiles are busy take the dense path. Absolute
+            thresholds only (ignored with ``relative=True``); one more host
+            synchronisation.
 
     Returns:
         :class:`HoughResult`; float32 for uint8 input, else the input's float
@@ -315,6 +324,8 @@ def hough_circles(
     check_number(sigma, "sigma", minimum=0.0)
     if not isinstance(relative, bool):
         raise TypeError(f"relative must be a bool, got {type(relative).__name__}")
+    if not isinstance(skip_flat, bool):
+        raise TypeError(f"skip_flat must be a bool, got {type(skip_flat).__name__}")
     from .colour import rgb_to_grey
 
     grey = rgb_to_grey(input)
@@ -329,11 +340,18 @@ def hough_circles(
     step = max(1, EDGE_CHUNK_PIXELS // (h * w))
     parts, sizes = [], []
     for i in range(0, b, step):
-        mag, edges, gx, gy = get_edge_features(grey[i:i + step], float(low_threshold), float(high_threshold),
-                                               float(sigma), relative, True)
-        parts.append(_prepare(mag, edges, gx, gy, unit))
-        sizes.append(mag.shape[0])
-        del mag, edges, gx, gy
+        part = grey[i:i + step]
+        pts = None
+        if skip_flat and not relative:
+            pts = tiled_edge_points(part, float(low_threshold), float(high_threshold), float(sigma), unit)
+        if pts is not None:
+            parts.append(_Prepared(pts))
+        else:
+            mag, edges, gx, gy = get_edge_features(part, float(low_threshold), float(high_threshold),
+                                                   float(sigma), relative, True)
+            parts.append(_prepare(mag, edges, gx, gy, unit))
+            del mag, edges, gx, gy
+        sizes.append(part.shape[0])
     del grey
     prep = _merge(parts, h, w, sizes)
     del parts
@@ -353,7 +371,7 @@ class CircleHough(nn.Module):
         super().__init__()
         self.radius_range = tuple(_check_radius_range(radius_range))
         allowed = {"max_circles", "min_distance", "threshold", "polarity", "low_threshold", "high_threshold",
-                   "sigma", "relative", "refine", "radius_step", "candidate_fraction"}
+                   "sigma", "relative", "refine", "radius_step", "candidate_fraction", "skip_flat"}
         unknown = set(options) - allowed
         if unknown:
             raise TypeError(f"CircleHough got unexpected option(s): {', '.join(sorted(unknown))}")

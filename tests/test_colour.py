@@ -80,3 +80,18 @@ def test_colour_evidence_bad_arguments(kwargs, exc, match):
         colour_evidence(torch.zeros(1, 3, 4, 4), **kwargs)
     with pytest.raises(ValueError, match="input"):
         colour_evidence(torch.zeros(1, 1, 4, 4), "red")
+
+
+def test_uint8_evidence_equals_float_evidence_and_reference():
+    """The integer uint8 path, the float path and the chromaticity definition agree."""
+    from e2h_torch.colour import chromaticity, colour_evidence
+
+    x8 = torch.randint(0, 256, (2, 3, 9, 11), dtype=torch.uint8, generator=torch.Generator().manual_seed(3))
+    xf = x8.double() / 255
+    chroma, v = chromaticity(xf)
+    for colour, own, others in (("red", 0, (1, 2)), ("blue", 2, (0, 1))):
+        d = chroma[:, own : own + 1] - torch.maximum(chroma[:, others[0] : others[0] + 1], chroma[:, others[1] : others[1] + 1])
+        ref = torch.sigmoid((d - 0.2) / 0.04) * torch.sigmoid((v - 0.06) / 0.015)
+        assert torch.allclose(colour_evidence(xf, colour), ref, atol=1e-12)
+        out8 = colour_evidence(x8, colour)
+        assert out8.dtype == torch.float32 and torch.allclose(out8.double(), ref, atol=1e-5)
