@@ -72,8 +72,9 @@ def _active_tiles(grey: torch.Tensor, low: float, tile: int) -> torch.Tensor:
     x = grey.detach()[:, 0]
     if x.dtype == torch.uint8 and x.device.type != "cpu":
         x = x.float()
-    # along rows first (contiguous runs), then along columns on the 1/tile-size result
-    mn, mx = _reduce_tiles(_reduce_tiles((x, x), 2, tile), 1, tile)
+    # down the columns first (vectorised along the rows; a reduction over short contiguous
+    # runs is several times slower), then along the rows of the 1/tile-size result
+    mn, mx = _reduce_tiles(_reduce_tiles((x, x), 1, tile), 2, tile)
     spread = _neighbourhood(mx, True) - _neighbourhood(mn, False)
     if grey.dtype == torch.uint8:
         spread = spread / 255.0
