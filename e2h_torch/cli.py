@@ -147,6 +147,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_common_arguments(c)
     c.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     c.set_defaults(func=cmd_correct)
+    from . import bench
+
+    bn = sub.add_parser("bench", help="side-by-side benchmark of each stage against OpenCV / kornia / scikit-image")
+    bench.add_arguments(bn)
+    bn.set_defaults(func=lambda a: bench.run(a, bn.error))
     from .archive import add_parser as add_archive_parser
 
     add_archive_parser(sub)

@@ -43,6 +43,7 @@ import torch
 from e2h_torch.config import load_config
 from e2h_torch.fiducial import FiducialDetector
 from e2h_torch.io import VideoReader, write_video
+from e2h_torch.peers import cv2_hough, cv2_moments
 from e2h_torch.simulation import RunConfig, render_run
 
 CONDITIONS: Dict[str, dict] = {
@@ -56,44 +57,6 @@ CONDITIONS: Dict[str, dict] = {
     "hard: tool over red": dict(program="static", tool=True),
 }
 HARD = {k for k in CONDITIONS if k.startswith("hard")}
-
-
-def hsv_masks(bgr: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
-    h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
-    sat = (s >= 90) & (v >= 40)
-    red = (((h <= 10) | (h >= 170)) & sat).astype(np.uint8) * 255
-    blue = ((h >= 100) & (h <= 130) & sat).astype(np.uint8) * 255
-    return red, blue
-
-
-def cv2_hough(frames: np.ndarray, r_min: float, r_max: float) -> np.ndarray:
-    out = np.full((len(frames), 2, 2), np.nan)
-    for i, rgb in enumerate(frames):
-        bgr = cv2.medianBlur(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), 5)
-        for k, mask in enumerate(hsv_masks(bgr)):
-            m = cv2.GaussianBlur(mask, (5, 5), 1.5)
-            c = cv2.HoughCircles(m, cv2.HOUGH_GRADIENT, dp=1, minDist=2 * r_max, param1=100, param2=12,
-                                 minRadius=int(r_min), maxRadius=int(math.ceil(r_max)))
-            if c is not None and len(c[0]):
-                out[i, k] = c[0][0][:2]
-    return out
-
-
-def cv2_moments(frames: np.ndarray, r_min: float, r_max: float) -> np.ndarray:
-    out = np.full((len(frames), 2, 2), np.nan)
-    min_area = 0.3 * math.pi * r_min ** 2
-    for i, rgb in enumerate(frames):
-        bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-        for k, mask in enumerate(hsv_masks(bgr)):
-            contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-            if not contours:
-                continue
-            c = max(contours, key=cv2.contourArea)
-            m = cv2.moments(c)
-            if m["m00"] >= min_area:
-                out[i, k] = (m["m10"] / m["m00"], m["m01"] / m["m00"])
-    return out
 
 
 def e2h(detector: FiducialDetector) -> Callable[[np.ndarray, float, float], np.ndarray]:

@@ -1,0 +1,462 @@
+"""Side-by-side benchmark of e2h_torch stages against their peers (``e2h-torch bench``).
+
+Every case runs in this one process on the same 720x1280 frames (synthetic
+ceiling-camera frames, see ``e2h_torch.synthetic.fiducial_frame``); each
+figure is the median of ``--repeat`` timed calls after a warm-up call.
+Ratios are "ours / peer" in time (below 1 means faster than the peer).
+
+    e2h-torch bench                               # all stages, batch 1 and 8
+    e2h-torch bench --stages median --memory --json bench.json
+    python tools/bench.py ...                     # the same, from a checkout
+
+Host synchronisations: for each of this project's cases, one extra call runs
+under a dispatch mode that counts the operations which read data back to the
+host (``.item()``, ``nonzero``, boolean-mask indexing, ``unique``,
+``masked_select``, ``tolist``/``numpy``, copies from an accelerator to the
+CPU). On CPU they cost little; on an accelerator each one is a stall. The
+count is per call (a whole batch): it does not grow with the batch size.
+
+Peers that are not installed (scikit-image is a ``dev`` extra) are skipped
+with a printed note.
+
+Peak memory (``--memory``) is measured in a fresh subprocess per case: the
+peak resident set size during one call, minus the resident size before it,
+minus the output itself, in MB and in multiples of the input's size.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+import torch
+
+
+@dataclass
+class Case:
+    stage: str
+    name: str
+    ours: bool
+    batch: int
+    run: Callable[[], object]
+    note: str = ""
+    frames: Optional[int] = None  # frames one call processes (default: batch)
+    ms_per_frame: float = float("nan")
+    extra: Dict[str, float] = field(default_factory=dict)
+
+
+def timed(fn: Callable[[], object], repeat: int, device: torch.device) -> float:
+    """Median wall time of one call in ms (synchronising accelerators)."""
+
+    def sync() -> None:
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    fn()
+    sync()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e3
+
+
+_SYNC_OPS = {"_local_scalar_dense", "nonzero", "masked_select", "unique", "_unique", "_unique2",
+             "unique_consecutive", "unique_dim", "repeat_interleave", "equal", "is_nonzero"}
+
+
+def count_syncs(fn: Callable[[], object]) -> int:
+    """Operations of one call of ``fn`` that read device data back to the host.
+
+    Counted in a dispatch mode (so every call inside the library is seen,
+    whatever the device): ``.item()``/``int()``/``float()``/``bool()`` of a
+    tensor, ``nonzero``, ``masked_select``, ``unique``, ``repeat_interleave``
+    without ``output_size``, ``equal``, indexing or index assignment with a
+    boolean mask, copies from a non-CPU device to the CPU; and, in a function
+    mode, ``tolist()`` and ``numpy()``. On an accelerator each is a stall of
+    the host until the device has caught up.
+    """
+    from torch.overrides import TorchFunctionMode
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    count = [0]
+
+    class Dispatch(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            kwargs = kwargs or {}
+            name = func.overloadpacket.__name__.rstrip("_")
+            if name in _SYNC_OPS and not (name == "repeat_interleave" and kwargs.get("output_size") is not None):
+                count[0] += 1
+            elif name in ("index", "index_put") and any(
+                    isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in (args[1] or ()) if i is not None):
+                count[0] += 1
+            elif name in ("_to_copy", "copy") and _to_host(func, args, kwargs):
+                count[0] += 1
+            return func(*args, **kwargs)
+
+    class Function(TorchFunctionMode):
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            if func in (torch.Tensor.tolist, torch.Tensor.numpy):
+                count[0] += 1
+            return func(*args, **(kwargs or {}))
+
+    with Function(), Dispatch():
+        fn()
+    return count[0]
+
+
+def _to_host(func, args, kwargs) -> bool:
+    """A copy from a non-CPU tensor into CPU memory."""
+    src = args[1] if func.overloadpacket.__name__.startswith("copy") else args[0]
+    if not isinstance(src, torch.Tensor) or src.device.type == "cpu":
+        return False
+    if func.overloadpacket.__name__.startswith("copy"):
+        return args[0].device.type == "cpu"
+    dev = kwargs.get("device")
+    return dev is not None and torch.device(dev).type == "cpu"
+
+
+def make_frames(batch: int) -> np.ndarray:
+    from e2h_torch.synthetic import fiducial_frame
+
+    frames = []
+    for i in range(batch):
+        f = fiducial_frame(red=(700.4 + 3 * i, 330.7), blue=(560.2, 390.1 + 2 * i), seed=i)
+        frames.append(f.permute(1, 2, 0).numpy())
+    return np.stack(frames)  # (B, H, W, 3) RGB uint8
+
+
+def median_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    import cv2
+    import kornia
+
+    from e2h_torch import hybrid_median_blur
+
+    b = frames.shape[0]
+    x8 = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous().to(device)
+    xf = x8.float() / 255.0
+    cases = [
+        Case("median", "e2h hybrid_median_blur k=5 uint8", True, b, lambda: hybrid_median_blur(x8, 5)),
+        Case("median", "e2h hybrid_median_blur k=5 float32", True, b, lambda: hybrid_median_blur(xf, 5)),
+        Case("median", "e2h hybrid_median_blur k=3 uint8", True, b, lambda: hybrid_median_blur(x8, 3)),
+        Case("median", "e2h hybrid_median_blur k=7 uint8", True, b, lambda: hybrid_median_blur(x8, 7)),
+    ]
+    if device.type == "cpu":
+        cases.append(Case("median", "cv2.medianBlur 5 uint8", False, b, lambda: [cv2.medianBlur(f, 5) for f in frames]))
+    if b == 1:  # kornia's median unfolds 25 values per pixel: ~2 GB at batch 8
+        cases.append(Case("median", "kornia median_blur 5x5 float32", False, b, lambda: kornia.filters.median_blur(xf, 5)))
+    return cases
+
+
+def canny_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    import cv2
+    import kornia
+
+    try:
+        from e2h_torch import canny
+    except ImportError:
+        return []
+    b = frames.shape[0]
+    grey = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames])
+    g8 = torch.from_numpy(grey)[:, None].contiguous().to(device)
+    gf = g8.float() / 255.0
+    # cv2 thresholds 50 / 100 on the unnormalised Sobel of 0..255 images are
+    # 50 / (8 * 255) and 100 / (8 * 255) in e2h_torch's units.
+    lo, hi = 50.0, 100.0
+    elo, ehi = lo / (8 * 255), hi / (8 * 255)
+    cases = [
+        Case("canny", "e2h canny sigma=0 uint8", True, b, lambda: canny(g8, elo, ehi, sigma=0.0)),
+        Case("canny", "e2h canny sigma=1 uint8", True, b, lambda: canny(g8, elo, ehi, sigma=1.0)),
+    ]
+    if device.type == "cpu":
+        cases += [
+            Case("canny", "cv2.Canny L2 (no blur)", False, b,
+                 lambda: [cv2.Canny(g, lo, hi, L2gradient=True) for g in grey]),
+            Case("canny", "cv2.GaussianBlur s=1 + cv2.Canny L2", False, b,
+                 lambda: [cv2.Canny(cv2.GaussianBlur(g, (7, 7), 1.0), lo, hi, L2gradient=True) for g in grey]),
+        ]
+    cases.append(Case("canny", "kornia canny sigma=1 float32", False, b,
+                      lambda: kornia.filters.canny(gf, elo * 8, ehi * 8, kernel_size=(7, 7), sigma=(1.0, 1.0))))
+    return cases
+
+
+def hysteresis_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    """Hysteresis on 720p Canny candidates plus a 45k-pixel spiral seeded at its inner end."""
+    import cv2
+
+    from e2h_torch import canny, hysteresis
+    from e2h_torch.synthetic import spiral_mask
+
+    b = frames.shape[0]
+    grey = torch.from_numpy(np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]))[:, None]
+    _, cand = canny(grey, 50 / 2040, 100 / 2040, sigma=1.0, hysteresis=False)
+    spiral, (ey, ex) = spiral_mask(300)
+    weak = cand.clone()
+    weak[:, 0, 400:700, 50:350] |= torch.from_numpy(spiral)
+    strong = torch.zeros_like(weak)
+    strong[:, 0, 400 + ey, 50 + ex] = True
+    weak, strong = weak.to(device), strong.to(device)
+    cases = []
+    backends = ("opencv", "torch") if device.type == "cpu" else ("torch",)
+    for be in backends:
+        cases.append(Case("hysteresis", f"e2h hysteresis backend={be} (+spiral)", True, b,
+                          lambda be=be: hysteresis(weak, strong, backend=be)))
+    return cases
+
+
+def hough_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    import cv2
+
+    from e2h_torch import hough_circles
+
+    b = frames.shape[0]
+    grey = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames])
+    g8 = torch.from_numpy(grey)[:, None].contiguous().to(device)
+    # The same edge thresholds as cv2.HoughCircles(param1=100): Canny(50, 100) on 0..255.
+    lo, hi = 50 / 2040, 100 / 2040
+
+    def ours():
+        with torch.inference_mode():
+            return hough_circles(g8, (15, 35), max_circles=8, low_threshold=lo, high_threshold=hi)
+
+    cases = [Case("hough", "e2h hough_circles r 15-35", True, b, ours)]
+    if device.type == "cpu":
+        blurred = [cv2.GaussianBlur(g, (0, 0), 1.0) for g in grey]
+        cases += [
+            Case("hough", "cv2.HoughCircles GRADIENT", False, b, lambda: [cv2.HoughCircles(
+                g, cv2.HOUGH_GRADIENT, 1, 15, param1=100, param2=15, minRadius=15, maxRadius=35) for g in blurred]),
+            Case("hough", "cv2.HoughCircles GRADIENT_ALT", False, b, lambda: [cv2.HoughCircles(
+                g, cv2.HOUGH_GRADIENT_ALT, 1.5, 15, param1=300, param2=0.8, minRadius=15, maxRadius=35)
+                for g in blurred]),
+        ]
+        if b == 1:
+            def skimage_run():
+                from skimage.feature import canny as sk_canny
+                from skimage.transform import hough_circle, hough_circle_peaks
+
+                e = sk_canny(grey[0].astype(np.float64) / 255.0, sigma=1.0, low_threshold=0.05, high_threshold=0.1)
+                radii = np.arange(15, 36)
+                return hough_circle_peaks(hough_circle(e, radii), radii, total_num_peaks=8)
+
+            try:
+                import skimage  # noqa: F401
+
+                cases.append(Case("hough", "skimage canny+hough_circle", False, b, skimage_run))
+            except ImportError:
+                print("# skipped scikit-image hough_circle: scikit-image is not installed (pip install '.[dev]')")
+    return cases
+
+
+def detector_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    from e2h_torch.config import load_config
+    from e2h_torch.peers import cv2_hough, cv2_moments
+
+    from e2h_torch.fiducial import FiducialDetector
+
+    b = frames.shape[0]
+    det = FiducialDetector.from_config(load_config()).to(device).eval()
+    x = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous().to(device)
+
+    def ours():
+        with torch.inference_mode():
+            return det(x)
+
+    cases = [Case("detector", "e2h FiducialDetector", True, b, ours)]
+    if device.type == "cpu":
+        cases += [Case("detector", "cv2 median+HSV+HoughCircles", False, b, lambda: cv2_hough(frames, 15, 35)),
+                  Case("detector", "cv2 HSV+contour moments", False, b, lambda: cv2_moments(frames, 15, 35))]
+    return cases
+
+
+def decode_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    """Decoding an H.264 720p video of the frames (reported apart from the processing)."""
+    import tempfile
+
+    from e2h_torch.io import VideoReader, write_video
+
+    b = frames.shape[0]
+    path = os.path.join(tempfile.mkdtemp(), "bench.mp4")
+    write_video(path, torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous(), fps=25, crf=18)
+
+    def decode(backend: str):
+        with VideoReader(path, chunk_size=b, backend=backend) as r:
+            return [c.frames for c in r]
+
+    return [Case("decode", f"decode H.264 ({be})", True, b, lambda be=be: decode(be)) for be in ("pyav", "opencv")]
+
+
+def pose_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    """ReferencePose on a whole run (1000 frames, from ground truth), per frame."""
+    from e2h_torch.pose import ReferencePose
+    from e2h_torch.simulation import RunConfig, measured_track
+
+    def track(cfg: RunConfig):
+        return measured_track(cfg, cfg.seed)
+
+    base = RunConfig(program="shift_rotate", duration_s=40.0)
+    ref = track(base)
+    cur = track(RunConfig(program="shift_rotate", duration_s=40.0, camera=(0.3, 4.0, -2.0), bump_frame=500, seed=5))
+    pose = ReferencePose(ref, (720, 1280), offset=0).to(device)
+    n = len(cur)
+    return [Case("pose", f"e2h ReferencePose, {n}-frame run", True, frames.shape[0], lambda: pose(cur), frames=n)]
+
+
+STAGES: Dict[str, Callable[[np.ndarray, torch.device], List[Case]]] = {
+    "median": median_cases,
+    "canny": canny_cases,
+    "hysteresis": hysteresis_cases,
+    "hough": hough_cases,
+    "detector": detector_cases,
+    "decode": decode_cases,
+    "pose": pose_cases,
+}
+
+# Cases whose peak memory --memory measures, as code run in a subprocess.
+MEMORY_SNIPPETS = {
+    "e2h hybrid_median_blur k=5 uint8": "from e2h_torch import hybrid_median_blur as f; x = X8; run = lambda: f(x, 5)",
+    "e2h hybrid_median_blur k=5 float32": "from e2h_torch import hybrid_median_blur as f; x = X8.float() / 255; run = lambda: f(x, 5)",
+    "cv2.medianBlur 5 uint8": "import cv2; fr = X8.permute(0, 2, 3, 1).contiguous().numpy(); run = lambda: [cv2.medianBlur(a, 5) for a in fr]",
+    "e2h hough_circles r 15-35": ("from e2h_torch import hough_circles; from e2h_torch.colour import rgb_to_grey; "
+                                  "x = (rgb_to_grey(X8) * 255).round().to(torch.uint8); "
+                                  "run = lambda: hough_circles(x, (15, 35), low_threshold=50 / 2040, high_threshold=100 / 2040)"),
+    "e2h FiducialDetector": ("from e2h_torch.fiducial import FiducialDetector; det = FiducialDetector().eval(); x = X8; "
+                             "run = lambda: det(x)"),
+}
+
+_MEMORY_CHILD = r"""
+import sys, torch
+B = int(sys.argv[1])
+from e2h_torch.bench import make_frames
+torch.set_grad_enabled(False)
+X8 = torch.from_numpy(make_frames(B)).permute(0, 3, 1, 2).contiguous()
+{snippet}
+def rss_kb(field):
+    for line in open('/proc/self/status'):
+        if line.startswith(field):
+            return int(line.split()[1])
+run()  # warm-up: imports, caches
+x_bytes = (x.numel() * x.element_size()) if 'x' in dir() else X8.numel()
+with open('/proc/self/clear_refs', 'w') as fh:
+    fh.write('5')  # reset the peak RSS counter
+before = rss_kb('VmRSS')
+out = run()
+peak = rss_kb('VmHWM')
+outs = out if isinstance(out, (list, tuple)) else [out]
+out_bytes = sum(o.numel() * o.element_size() if hasattr(o, 'numel') else getattr(o, 'nbytes', 0) for o in outs)
+print((peak - before) * 1024 - out_bytes, x_bytes)
+"""
+
+
+def measure_memory(name: str, batch: int) -> Optional[Dict[str, float]]:
+    snippet = MEMORY_SNIPPETS.get(name)
+    if snippet is None:
+        return None
+    code = _MEMORY_CHILD.replace("{snippet}", snippet)
+    # A fixed mmap threshold makes glibc return large blocks to the OS when freed,
+    # so the peak RSS of the measured call counts memory the warm-up call had freed.
+    env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", MALLOC_TRIM_THRESHOLD_="0")
+    res = subprocess.run([sys.executable, "-c", code, str(batch)], capture_output=True, text=True, env=env)
+    if res.returncode != 0:
+        return {"error": res.stderr.strip().splitlines()[-1] if res.stderr else "failed"}
+    extra, x_bytes = (float(v) for v in res.stdout.split())
+    return {"extra_mb": extra / 2**20, "input_mb": x_bytes / 2**20, "extra_in_inputs": extra / x_bytes}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The benchmark's options (shared by ``tools/bench.py`` and ``e2h-torch bench``)."""
+    p.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated, from {', '.join(STAGES)}")
+    p.add_argument("--batch", default="1,8", help="comma-separated batch sizes")
+    p.add_argument("--repeat", type=int, default=7, help="timed calls per case (the median is reported)")
+    p.add_argument("--device", default="cpu", help="torch device for this project's cases (peers run on CPU)")
+    p.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: as set)")
+    p.add_argument("--memory", action="store_true", help="also measure peak memory at the largest batch")
+    p.add_argument("--no-syncs", action="store_true", help="do not count host synchronisations")
+    p.add_argument("--json", default=None, help="write the results to this JSON file")
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return run(p.parse_args(argv), p.error)
+
+
+def run(args: argparse.Namespace, error: Callable[[str], None]) -> int:
+    """Run the benchmark with parsed ``args``; ``error(message)`` reports a bad option."""
+    import cv2
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+        cv2.setNumThreads(args.threads)
+    device = torch.device(args.device)
+    stages = [s.strip() for s in args.stages.split(",") if s.strip()]
+    for s in stages:
+        if s not in STAGES:
+            error(f"unknown stage {s!r}; choose from {', '.join(STAGES)}")
+    try:
+        batches = [int(v) for v in args.batch.split(",")]
+    except ValueError:
+        error(f"--batch must be comma-separated integers, got {args.batch!r}")
+    if not batches or min(batches) < 1:
+        error(f"--batch sizes must be >= 1, got {args.batch!r}")
+    if args.repeat < 1:
+        error(f"--repeat must be >= 1, got {args.repeat}")
+
+    print(f"# e2h_torch bench: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+          f"torch {torch.__version__} ({torch.get_num_threads()} threads), OpenCV {cv2.__version__} "
+          f"({cv2.getNumThreads()} threads), device {device}")
+    results: List[Case] = []
+    for b in batches:
+        frames = make_frames(b)
+        for s in stages:
+            for case in STAGES[s](frames, device):
+                case.ms_per_frame = timed(case.run, args.repeat, device) / (case.frames or b)
+                if case.ours and not args.no_syncs:
+                    case.extra["syncs_per_call"] = count_syncs(case.run)
+                results.append(case)
+    if args.memory:
+        bmax = max(batches)
+        for case in results:
+            if case.batch == bmax:
+                mem = measure_memory(case.name, bmax)
+                if mem:
+                    case.extra.update(mem)
+
+    for s in stages:
+        for b in batches:
+            rows = [c for c in results if c.stage == s and c.batch == b]
+            if not rows:
+                continue
+            peers = [c for c in rows if not c.ours]
+            print(f"\n## {s}, batch {b}, 720x1280")
+            header = f"{'case':40s} {'ms/frame':>9s} {'fps':>8s}" + "".join(f" {'vs ' + c.name[:22]:>26s}" for c in peers)
+            print(header)
+            for c in rows:
+                line = f"{c.name:40s} {c.ms_per_frame:9.2f} {1e3 / c.ms_per_frame:8.1f}"
+                if c.ours:
+                    line += "".join(f" {c.ms_per_frame / pc.ms_per_frame:25.3f}x" for pc in peers)
+                if "syncs_per_call" in c.extra:
+                    line += f"   host syncs {c.extra['syncs_per_call']}/call"
+                if "extra_mb" in c.extra:
+                    line += f"   peak extra {c.extra['extra_mb']:.1f} MB = {c.extra['extra_in_inputs']:.2f} x input"
+                print(line)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump([{"stage": c.stage, "name": c.name, "ours": c.ours, "batch": c.batch,
+                        "ms_per_frame": c.ms_per_frame, "fps": 1e3 / c.ms_per_frame, **c.extra} for c in results],
+                      fh, indent=1)
+        print(f"\nwrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

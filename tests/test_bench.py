@@ -1,0 +1,41 @@
+"""The benchmark (e2h-torch bench): runs, prints ratios, writes JSON, counts host synchronisations."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from e2h_torch.bench import count_syncs
+from e2h_torch.cli import main
+
+
+def test_count_syncs_sees_host_reads():
+    x = torch.arange(10.0)
+    assert count_syncs(lambda: x * 2 + 1) == 0
+    assert count_syncs(lambda: x.sum().item()) == 1
+    assert count_syncs(lambda: x.nonzero()) == 1
+    assert count_syncs(lambda: x[x > 3]) == 1  # boolean-mask indexing
+    assert count_syncs(lambda: x.tolist()) == 1
+    assert count_syncs(lambda: (float(x[0]), bool(x[1] > 0))) == 2
+    assert count_syncs(lambda: torch.repeat_interleave(x, 2)) == 0  # a Python repeat count: no read
+    assert count_syncs(lambda: torch.repeat_interleave(x, torch.full((10,), 2))) == 1
+
+
+def test_bench_cli_runs_and_writes_json(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--stages", "pose,median", "--batch", "1", "--repeat", "1", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "## median, batch 1" in text and "cv2.medianBlur" in text and "host syncs 0/call" in text
+    rows = json.loads(out.read_text())
+    ours = [r for r in rows if r["ours"]]
+    assert ours and all(r["ms_per_frame"] > 0 and r["fps"] > 0 and "syncs_per_call" in r for r in ours)
+    assert any(not r["ours"] for r in rows)  # the peers ran in the same process
+
+
+@pytest.mark.parametrize("args, match", [(["--stages", "nope"], "unknown stage"), (["--batch", "0"], "batch"),
+                                         (["--batch", "x"], "batch"), (["--repeat", "0"], "repeat")])
+def test_bench_bad_options(args, match, capsys):
+    with pytest.raises(SystemExit):
+        main(["bench", *args])
+    assert match in capsys.readouterr().err
