@@ -20,7 +20,7 @@ VOTE_CHUNK = 1 << 15
 #: Downsampling factor of the vote accumulator for bands with
 #: ``r_lo >= ACC_FACTOR_MIN_RADIUS`` (see :func:`accumulator_factor`).
 ACC_FACTOR = 2
-ACC_FACTOR_MIN_RADIUS = 8.0
+ACC_FACTOR_MIN_RADIUS = 6.0
 
 
 class EdgePoints(NamedTuple):

@@ -292,7 +292,12 @@ class FiducialDetector(nn.Module):
         idx = found.nonzero().squeeze(1)
         if idx.numel() > 0:
             m = self.fine_radius_margin
-            size = 2 * int(math.ceil(r_max + m + 3 * self.sigma + 4)) + 1
+            # One radius window for all crops: the union of coarse radius +- margin; crops just
+            # large enough for it (plus the edge detector's reach).
+            rc = best[idx, 2]
+            lo_r = max(0.5, float(rc.detach().min()) - m)
+            hi_r = float(rc.detach().max()) + m
+            size = 2 * int(math.ceil(hi_r + 3 * self.sigma + 4)) + 1
             owner = idx // 2
             if f == 1:  # the frames were filtered at full resolution already
                 crops_rgb, origin = _crops(small, owner, best[idx, :2], size)
@@ -310,10 +315,6 @@ class FiducialDetector(nn.Module):
                 colour = (idx % 2).view(-1, 1, 1, 1)
                 crops = torch.where(colour == 0, ev_crops[:, 0:1], ev_crops[:, 1:2])
                 polarity, lo, hi = "bright", self.low_threshold, self.high_threshold
-            # One radius window for all crops: the union of coarse radius +- margin.
-            rc = best[idx, 2]
-            lo_r = max(0.5, float(rc.detach().min()) - m)
-            hi_r = float(rc.detach().max()) + m
             # The coarse stage decided what is found; the fine stage only locates it.
             fc, fs, fv = self._hough(crops, (lo_r, hi_r), polarity, lo, hi, k=4, threshold=0.05)
             local = best[idx, :2] - origin  # coarse centre in crop coordinates
