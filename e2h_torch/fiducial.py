@@ -45,6 +45,9 @@ from .hough import hough_circles, hough_circles_from_gradients, unit_edge_streng
 __all__ = ["FiducialResult", "FiducialDetector", "ColourSegmenter"]
 
 COLOURS = ("red", "blue")
+#: Frames per sub-batch on CPU: larger batches are split (64 frames of 720p: 14.4 ->
+#: 11.2 ms per frame on 2 cores), as their intermediates then stay in cache.
+CPU_CHUNK = 8
 
 
 class FiducialResult(NamedTuple):
@@ -266,6 +269,16 @@ class FiducialDetector(nn.Module):
                                   torch.zeros(0, 2, dtype=torch.bool, device=dev), z2.clone())
         if frames.is_floating_point() and frames.dtype != fdt:
             frames = frames.to(fdt)
+        if dev.type == "cpu" and t > CPU_CHUNK and not torch.compiler.is_compiling():
+            # on CPU, sub-batches whose intermediates stay in cache (each frame's result is
+            # independent of the others in its batch: the same values, tested)
+            parts = [self._detect(frames[i : i + CPU_CHUNK], fdt) for i in range(0, t, CPU_CHUNK)]
+            return FiducialResult(*(torch.cat(f, dim=0) for f in zip(*parts)))
+        return self._detect(frames, fdt)
+
+    def _detect(self, frames: torch.Tensor, fdt: torch.dtype) -> FiducialResult:
+        t = frames.shape[0]
+        dev = frames.device
         r_min, r_max = self.radius_range
         k = self.kernel_size
 

@@ -182,3 +182,15 @@ def test_filtered_crop_equals_crop_of_filtered_frame(centre):
     padded, origin2 = _crops(frames, owner, c, size, pad=k // 2)
     assert padded.shape[-2:] == (size + k - 1, size + k - 1) and torch.equal(origin, origin2)
     assert torch.equal(hybrid_median_blur(padded, k)[..., k // 2 : k // 2 + size, k // 2 : k // 2 + size], inner)
+
+
+def test_cpu_sub_batches_give_the_same_result(clean_run, monkeypatch):
+    import e2h_torch.fiducial as fid
+
+    frames, _ = clean_run
+    det = FiducialDetector(RADII)
+    whole = det(frames)
+    monkeypatch.setattr(fid, "CPU_CHUNK", 3)  # 4 frames: sub-batches of 3 and 1
+    split = det(frames)
+    for a, b in zip(whole, split):
+        assert torch.equal(torch.nan_to_num(a, nan=-1.0), torch.nan_to_num(b, nan=-1.0))
