@@ -29,18 +29,16 @@ Conventions: x = column, y = row, pixels, the top-left pixel's centre is (0, 0).
 """
 from __future__ import annotations
 
-import math
-from typing import Any, Dict, Mapping, NamedTuple, Optional, Sequence, Tuple
+from typing import Any, Mapping, NamedTuple, Optional, Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from ._checks import IMAGE_DTYPES, check_choice, check_image, check_number
+from ._hough_refine import area_downsample, crop_size, crops, refine_in_crops, to_full_resolution
 from .colour import evidence_maps, rgb_to_grey, to_float_image
-from .edges import edge_features
 from .filters import hybrid_median_blur
-from .hough import hough_circles, hough_circles_from_gradients, unit_edge_strength
+from .hough import hough_circles
 
 __all__ = ["FiducialResult", "FiducialDetector", "ColourSegmenter"]
 
@@ -103,62 +101,6 @@ class ColourSegmenter(nn.Module):
         check_image(input, "input", dtypes=IMAGE_DTYPES, channels=(3,))
         soft = self.log_softness.exp()
         return evidence_maps(input, COLOURS, self.threshold.unbind(), soft.unbind(), float(self.min_brightness))
-
-
-def _area_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
-    """Area-average (T, C, H, W) by ``factor``; rows/columns beyond a multiple are dropped.
-
-    uint8 stays uint8 (the mean rounded half up, summed in int16/int32: a
-    quarter of the memory traffic of a float pool); float uses ``avg_pool2d``
-    (differentiable).
-    """
-    if factor == 1:
-        return x
-    h, w = x.shape[-2:]
-    x = x[..., : h - h % factor, : w - w % factor]
-    if x.dtype != torch.uint8:
-        return F.avg_pool2d(x, factor)
-    n = factor * factor
-    acc_dtype = torch.int16 if 255 * n + n // 2 <= torch.iinfo(torch.int16).max else torch.int32
-    acc = x[..., 0::factor, 0::factor].to(acc_dtype)
-    for i in range(factor):
-        for j in range(factor):
-            if i or j:
-                acc.add_(x[..., i::factor, j::factor])
-    acc.add_(n // 2)
-    if n & (n - 1) == 0:  # a power of two: a shift, several times faster than an integer division
-        acc.bitwise_right_shift_(n.bit_length() - 1)
-    else:
-        acc.div_(n, rounding_mode="floor")
-    return acc.to(torch.uint8)
-
-
-def _crops(images: torch.Tensor, owner: torch.Tensor, centres: torch.Tensor, size: int,
-           pad: int = 0) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Square crops of ``size`` around ``centres``, kept inside the image where possible.
-
-    Args:
-        images: (T, C, H, W).
-        owner: (N,) frame index of each crop.
-        centres: (N, 2) approximate centres (x, y), px (finite).
-        pad: extra pixels on every side (for a filter applied to the crop).
-
-    Returns:
-        ``(crops (N, C, size + 2 pad, size + 2 pad), origins (N, 2))``: the
-        top-left pixel (x0, y0) of the inner ``size x size`` crop in the
-        image; pixels beyond the border replicate it.
-    """
-    t, c, h, w = images.shape
-    half = size // 2
-    ix = centres[:, 0].round().long() - half
-    iy = centres[:, 1].round().long() - half
-    ix = ix.clamp(0, max(0, w - size)) if w >= size else ix
-    iy = iy.clamp(0, max(0, h - size)) if h >= size else iy
-    ar = torch.arange(-pad, size + pad, device=images.device)
-    xs = (ix[:, None] + ar).clamp(0, w - 1)  # (N, S)
-    ys = (iy[:, None] + ar).clamp(0, h - 1)
-    crops = images[owner[:, None, None], :, ys[:, :, None], xs[:, None, :]]  # (N, S, S, C)
-    return crops.permute(0, 3, 1, 2), torch.stack([ix, iy], dim=1).to(centres.dtype)
 
 
 class FiducialDetector(nn.Module):
@@ -249,15 +191,6 @@ class FiducialDetector(nn.Module):
         return (f"radius_range={self.radius_range}, kernel_size={self.kernel_size}, "
                 f"coarse_to_fine={self.coarse_to_fine}, downsample={self.downsample}, refine_on={self.refine_on!r}")
 
-    # ------------------------------------------------------------------ stages
-    def _hough(self, evidence_or_grey: torch.Tensor, radius_range: Tuple[float, float], polarity: str,
-               low: float, high: float, k: int, threshold: float) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        f = edge_features(evidence_or_grey, low, high, self.sigma)
-        res = hough_circles_from_gradients(f.magnitude, f.gx, f.gy, radius_range, edges=f.edges, max_circles=k,
-                                           threshold=threshold, polarity=polarity,
-                                           strength_unit=unit_edge_strength(self.sigma), edge_sigma=self.sigma)
-        return res.circles, res.score, res.valid
-
     def forward(self, frames: torch.Tensor) -> FiducialResult:
         check_image(frames, "frames", dtypes=IMAGE_DTYPES, channels=(3,))
         t, _, h, w = frames.shape
@@ -278,14 +211,13 @@ class FiducialDetector(nn.Module):
 
     def _detect(self, frames: torch.Tensor, fdt: torch.dtype) -> FiducialResult:
         t = frames.shape[0]
-        dev = frames.device
         r_min, r_max = self.radius_range
         k = self.kernel_size
 
         # Coarse: the filter on the area-downsampled frames (a quarter of the
         # work at downsample 2), then both colours of all frames in one batch (2T, 1, h, w).
         f = self.downsample
-        small = _area_downsample(frames, f)
+        small = area_downsample(frames, f)
         small = hybrid_median_blur(small, k) if k else small
         evidence = self.segmenter(small if small.dtype == torch.uint8 else small.to(fdt))  # (T, 2, h, w)
         ev = evidence.reshape(2 * t, 1, *evidence.shape[-2:])
@@ -294,8 +226,7 @@ class FiducialDetector(nn.Module):
                             low_threshold=self.low_threshold, high_threshold=self.high_threshold, sigma=self.sigma,
                             skip_flat=True)
         circles, score, valid = res
-        best = circles[:, 0] * f  # (2T, 3)
-        best = best + torch.tensor([(f - 1) / 2, (f - 1) / 2, 0.0], dtype=best.dtype, device=dev)  # pixel centres
+        best = to_full_resolution(circles[:, 0], f)  # (2T, 3)
         found = valid[:, 0] & (score[:, 0] >= self.min_score)
         best_score = score[:, 0]
 
@@ -305,42 +236,28 @@ class FiducialDetector(nn.Module):
         idx = found.nonzero().squeeze(1)
         if idx.numel() > 0:
             m = self.fine_radius_margin
-            # One radius window for all crops: the union of coarse radius +- margin; crops just
-            # large enough for it (plus the edge detector's reach).
-            rc = best[idx, 2]
-            lo_r = max(0.5, float(rc.detach().min()) - m)
-            hi_r = float(rc.detach().max()) + m
-            size = 2 * int(math.ceil(hi_r + 3 * self.sigma + 4)) + 1
+            size, lo_r, hi_r = crop_size(best[idx, 2], m, self.sigma)
             owner = idx // 2
             if f == 1:  # the frames were filtered at full resolution already
-                crops_rgb, origin = _crops(small, owner, best[idx, :2], size)
+                crops_rgb, origin = crops(small, owner, best[idx, :2], size)
             else:
                 pad = k // 2
-                crops_rgb, origin = _crops(frames, owner, best[idx, :2], size, pad)
+                crops_rgb, origin = crops(frames, owner, best[idx, :2], size, pad)
                 if k:
                     crops_rgb = hybrid_median_blur(crops_rgb, k)[..., pad : pad + size, pad : pad + size]
             crops_rgb = to_float_image(crops_rgb, fdt)
             if self.refine_on == "luma":
-                crops = rgb_to_grey(crops_rgb)
+                crop = rgb_to_grey(crops_rgb)
                 polarity, lo, hi = "both", self.luma_low_threshold, self.luma_high_threshold
             else:
                 ev_crops = self.segmenter(crops_rgb)
                 colour = (idx % 2).view(-1, 1, 1, 1)
-                crops = torch.where(colour == 0, ev_crops[:, 0:1], ev_crops[:, 1:2])
+                crop = torch.where(colour == 0, ev_crops[:, 0:1], ev_crops[:, 1:2])
                 polarity, lo, hi = "bright", self.low_threshold, self.high_threshold
             # The coarse stage decided what is found; the fine stage only locates it.
-            fc, fs, fv = self._hough(crops, (lo_r, hi_r), polarity, lo, hi, k=4, threshold=0.05)
-            local = best[idx, :2] - origin  # coarse centre in crop coordinates
-            d = torch.linalg.vector_norm(fc[..., :2] - local[:, None], dim=-1)
-            dr = (fc[..., 2] - rc[:, None]).abs()
-            ok = fv & (d <= m) & (dr <= m)
-            # Among acceptable fine circles pick the best score; keep the coarse one if none.
-            pick = torch.where(ok, fs, torch.full_like(fs, -1.0)).argmax(dim=1)
-            any_ok = ok.any(dim=1)
-            chosen = fc[torch.arange(idx.numel(), device=dev), pick]
-            refined = torch.cat([chosen[:, :2] + origin, chosen[:, 2:3]], dim=1)
+            refined, _, _ = refine_in_crops(crop, origin, best[idx], (lo_r, hi_r), m, lo, hi, self.sigma, polarity)
             best = best.clone()
-            best[idx] = torch.where(any_ok[:, None], refined, best[idx])
+            best[idx] = refined
 
         nan = torch.full_like(best, float("nan"))
         best = torch.where(found[:, None], best, nan).view(t, 2, 3)

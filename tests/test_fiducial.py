@@ -152,7 +152,7 @@ def test_segmenter_bad_parameters():
 
 @pytest.mark.parametrize("factor", [2, 3])
 def test_area_downsample_uint8_is_the_rounded_mean(factor):
-    from e2h_torch.fiducial import _area_downsample
+    from e2h_torch._hough_refine import area_downsample as _area_downsample
 
     x = torch.randint(0, 256, (2, 3, 13, 17), dtype=torch.uint8, generator=torch.Generator().manual_seed(factor))
     out = _area_downsample(x, factor)
@@ -172,7 +172,7 @@ def test_area_downsample_uint8_is_the_rounded_mean(factor):
 def test_filtered_crop_equals_crop_of_filtered_frame(centre):
     """The fine stage filters padded crops; inside the image that is exactly the filtered frame's crop."""
     from e2h_torch.filters import hybrid_median_blur
-    from e2h_torch.fiducial import _crops
+    from e2h_torch._hough_refine import crops as _crops
 
     frames = torch.randint(0, 256, (2, 3, 60, 80), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
     owner = torch.tensor([1])
