@@ -12,7 +12,6 @@ import math
 from typing import Tuple
 
 import torch
-import torch.nn.functional as F
 
 
 def area_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
@@ -27,15 +26,19 @@ def area_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
         return x
     h, w = x.shape[-2:]
     x = x[..., : h - h % factor, : w - w % factor]
-    if x.dtype != torch.uint8:
-        return F.avg_pool2d(x, factor)
     n = factor * factor
-    acc_dtype = torch.int16 if 255 * n + n // 2 <= torch.iinfo(torch.int16).max else torch.int32
-    acc = x[..., 0::factor, 0::factor].to(acc_dtype)
+    if x.dtype == torch.uint8:
+        acc_dtype = torch.int16 if 255 * n + n // 2 <= torch.iinfo(torch.int16).max else torch.int32
+    else:
+        acc_dtype = x.dtype
+    # a sum of strided views (faster than avg_pool2d on CPU, and differentiable)
+    acc = x[..., 0::factor, 0::factor].to(acc_dtype, copy=True)  # a new tensor: the input is never written
     for i in range(factor):
         for j in range(factor):
             if i or j:
                 acc.add_(x[..., i::factor, j::factor])
+    if x.dtype != torch.uint8:
+        return acc * (1.0 / n)
     acc.add_(n // 2)
     if n & (n - 1) == 0:  # a power of two: a shift, several times faster than an integer division
         acc.bitwise_right_shift_(n.bit_length() - 1)
@@ -95,39 +98,41 @@ def refine_in_crops(crop: torch.Tensor, origin: torch.Tensor, coarse: torch.Tens
                     polarity: str) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Locate each coarse circle again in its full-resolution crop.
 
+    No voting: the coarse circle is the start of the least-squares fit to the
+    crop's edge points (two rounds with wide bands, then the final fit, as
+    after a downsampled accumulator), and the fitted circle's angular support
+    is its score.
+
     Args:
         crop: (N, 1, S, S) float grey (or evidence) crops.
         origin: (N, 2) the crops' top-left pixels (x0, y0) in the image.
         coarse: (N, 3) the coarse circles (x, y, r) in full-resolution pixels.
-        window: (lo_r, hi_r) the radius window searched.
-        margin: a fine circle is accepted within ``margin`` px of the coarse
-            centre and radius.
+        window: (lo_r, hi_r) radii the fit may end in (about; +-1 px).
+        margin: the fitted circle is accepted within ``margin`` px of the
+            coarse centre and radius.
         low, high, sigma: the edge detector's thresholds and smoothing.
         polarity: as :func:`~e2h_torch.hough.hough_circles`.
 
     Returns:
-        ``(circles (N, 3), score (N,), ok (N,))``: the best-scoring accepted
-        fine circle in image coordinates and its score; where none is
-        accepted (``ok`` False) the coarse circle and a score of 0.
-        Differentiable with respect to ``crop``.
+        ``(circles (N, 3), score (N,), ok (N,))``: the fitted circle in image
+        coordinates and its score; where it is not accepted (``ok`` False)
+        the coarse circle and a score of 0. Differentiable with respect to
+        ``crop`` (and ``coarse`` where not accepted).
     """
     from .edges import edge_features
-    from .hough import hough_circles_from_gradients, unit_edge_strength
+    from .hough import _SIGNS, _prepare, locate, unit_edge_strength
 
     f = edge_features(crop, low, high, sigma)
-    res = hough_circles_from_gradients(f.magnitude, f.gx, f.gy, window, edges=f.edges, max_circles=4,
-                                       threshold=0.05, polarity=polarity, strength_unit=unit_edge_strength(sigma),
-                                       edge_sigma=sigma)
-    fc, fs, fv = res
-    local = coarse[:, :2] - origin  # the coarse centre in crop coordinates
-    d = torch.linalg.vector_norm(fc[..., :2] - local[:, None], dim=-1)
-    dr = (fc[..., 2] - coarse[:, None, 2]).abs()
-    ok = fv & (d <= margin) & (dr <= margin)
-    pick = torch.where(ok, fs, torch.full_like(fs, -1.0)).argmax(dim=1)
-    rows = torch.arange(crop.shape[0], device=crop.device)
-    chosen = fc[rows, pick]
-    refined = torch.cat([chosen[:, :2] + origin, chosen[:, 2:3]], dim=1)
-    any_ok = ok.any(dim=1)
-    circles = torch.where(any_ok[:, None], refined, coarse)
-    score = torch.where(any_ok, fs[rows, pick], torch.zeros_like(fs[:, 0]))
-    return circles, score, any_ok
+    pts = _prepare(f.magnitude, f.edges, f.gx, f.gy, unit_edge_strength(sigma)).pts
+    size = crop.shape[-1]
+    local = (coarse[:, :2] - origin)[:, None]  # (N, 1, 2) the coarse centre in crop coordinates
+    lo_r, hi_r = window
+    c, r, score = locate(pts, size, size, local, lo_r, hi_r, _SIGNS[polarity][1], True, "fit", sigma,
+                         r0=coarse[:, None, 2])
+    c, r, score = c[:, 0], r[:, 0], score[:, 0]
+    d = torch.linalg.vector_norm(c - local[:, 0], dim=-1)
+    ok = (d <= margin) & ((r - coarse[:, 2]).abs() <= margin) & (r >= lo_r - 1.0) & (r <= hi_r + 1.0)
+    ok = ok & (score >= 0.05) & torch.isfinite(c).all(-1) & torch.isfinite(r)
+    fitted = torch.cat([c + origin, r[:, None]], dim=1)
+    circles = torch.where(ok[:, None], fitted, coarse)
+    return circles, torch.where(ok, score, torch.zeros_like(score)), ok

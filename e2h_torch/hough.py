@@ -114,6 +114,7 @@ from torch import nn
 
 from ._checks import FLOAT_DTYPES, IMAGE_DTYPES, check_choice, check_image, check_number, check_same_device, check_tensor
 from ._flat_tiles import tiled_edge_points
+from ._hough_refine import area_downsample, crop_size, crops, refine_in_crops, to_full_resolution
 from ._hough_peaks import accumulator_peaks, centroid3, greedy_min_distance
 from ._hough_radius import circle_support, fit_circle, gather_windows, radial_histogram_radius
 from ._hough_vote import (EdgePoints, acc_to_image, accumulator_factor, edge_points, get_edge_features, radius_samples,
@@ -279,6 +280,7 @@ def hough_circles(
     radius_step: float = 0.5,
     candidate_fraction: float = 0.5,
     skip_flat: bool = False,
+    downsample: int = 1,
 ) -> HoughResult:
     """Find circles in a batch of images.
 
@@ -309,6 +311,17 @@ def hough_circles(
             images where most tiles are busy take the dense path. Absolute
             thresholds only (ignored with ``relative=True``); one more host
             synchronisation.
+        downsample: coarse-to-fine when > 1: the transform runs on the image
+            area-averaged by this factor (radii, ``min_distance`` scaled), and
+            each circle it finds is located again at full resolution in a crop
+            around it (radius window: the coarse radius +- ``1.5 *
+            downsample`` px; the edge thresholds are the same). Validity
+            comes from the coarse stage; centre, radius and score from the
+            fine one where it finds the circle. Several times faster on large
+            frames, with the full-resolution precision; circles closer than
+            a few pixels or below about 4 px of radius at the coarse scale are
+            not separated. ``r_min / downsample`` must be >= 4; absolute
+            thresholds only.
 
     Returns:
         :class:`HoughResult`; float32 for uint8 input, else the input's float
@@ -326,13 +339,32 @@ def hough_circles(
         raise TypeError(f"relative must be a bool, got {type(relative).__name__}")
     if not isinstance(skip_flat, bool):
         raise TypeError(f"skip_flat must be a bool, got {type(skip_flat).__name__}")
-    from .colour import rgb_to_grey
+    check_number(downsample, "downsample", minimum=1, integer=True)
+    downsample = int(downsample)
+    if downsample > 1:
+        if r_min / downsample < 4.0:
+            raise ValueError(f"downsample={downsample} is too coarse for r_min={r_min}: r_min / downsample must be "
+                             f">= 4 px")
+        if relative:
+            raise ValueError("downsample > 1 needs absolute thresholds (relative=False): the crops of the fine "
+                             "stage have other maxima than the whole image")
+    if input.shape[0] == 0:
+        dtype = input.dtype if input.dtype in (torch.float32, torch.float64) else torch.float32
+        return _empty(0, int(max_circles), dtype, input.device)
+    grey = None if downsample > 1 else _grey(input)
+    md = r_min if min_distance is None else float(min_distance)
+    args = (int(max_circles), float(threshold), polarity, float(low_threshold), float(high_threshold), float(sigma),
+            relative, refine, float(radius_step), float(candidate_fraction), skip_flat)
+    if downsample == 1:
+        return _hough_grey(grey, r_min, r_max, md, *args)
+    return _coarse_to_fine(input, downsample, r_min, r_max, md, *args)
 
-    grey = rgb_to_grey(input)
-    if grey.dtype in (torch.float16, torch.bfloat16):
-        grey = grey.float()
-    if grey.shape[0] == 0:
-        return _empty(0, int(max_circles), grey.dtype, grey.device)
+
+def _hough_grey(grey: torch.Tensor, r_min: float, r_max: float, min_distance: float, max_circles: int,
+                threshold: float, polarity: str, low_threshold: float, high_threshold: float, sigma: float,
+                relative: bool, refine: str, radius_step: float, candidate_fraction: float,
+                skip_flat: bool) -> HoughResult:
+    """:func:`hough_circles` at one resolution on (B >= 1, 1, H, W) float ``grey`` (unchecked)."""
     unit = unit_edge_strength(float(sigma))
     b, _, h, w = grey.shape
     # edge features in sub-batches of <= EDGE_CHUNK_PIXELS pixels: their
@@ -355,9 +387,52 @@ def hough_circles(
     del grey
     prep = _merge(parts, h, w, sizes)
     del parts
-    return _search(prep, b, h, w, r_min, r_max, int(max_circles),
-                   r_min if min_distance is None else float(min_distance), float(threshold), polarity, refine,
-                   float(radius_step), float(candidate_fraction), float(sigma))
+    return _search(prep, b, h, w, r_min, r_max, max_circles, min_distance, threshold, polarity, refine,
+                   radius_step, candidate_fraction, sigma)
+
+
+def _grey(input: torch.Tensor) -> torch.Tensor:
+    """(B, 1, H, W) float grey of a grey or RGB, uint8 or float image (16-bit floats as float32)."""
+    from .colour import rgb_to_grey
+
+    grey = rgb_to_grey(input)
+    return grey.float() if grey.dtype in (torch.float16, torch.bfloat16) else grey
+
+
+def _coarse_to_fine(input: torch.Tensor, f: int, r_min: float, r_max: float, min_distance: float, max_circles: int,
+                    threshold: float, polarity: str, low_threshold: float, high_threshold: float, sigma: float,
+                    relative: bool, refine: str, radius_step: float, candidate_fraction: float,
+                    skip_flat: bool) -> HoughResult:
+    """``hough_circles(..., downsample=f)``: detect on the area-averaged image, locate in full-resolution crops.
+
+    The input is downsampled (uint8 as uint8) and cropped before the grey
+    conversion: only the small image and the crops become float."""
+    coarse = _hough_grey(_grey(area_downsample(input, f)), r_min / f, r_max / f, min_distance / f, max_circles, threshold,
+                         polarity, low_threshold, high_threshold, sigma, relative, refine, radius_step,
+                         candidate_fraction, skip_flat)
+    b, k = coarse.valid.shape
+    valid = coarse.valid
+    circles = to_full_resolution(coarse.circles, f).reshape(b * k, 3)
+    score = coarse.score.reshape(b * k)
+    idx = valid.reshape(-1).nonzero().squeeze(1)
+    if idx.numel() > 0:
+        m = 1.5 * f  # the coarse circle is within a fraction of a coarse pixel
+        size, lo_r, hi_r = crop_size(circles[idx, 2], m, sigma)
+        crop, origin = crops(input, idx // k, circles[idx, :2], size)
+        crop = _grey(crop)
+        fine, fine_score, ok = refine_in_crops(crop, origin, circles[idx], (lo_r, hi_r), m, low_threshold,
+                                               high_threshold, sigma, polarity)
+        circles = circles.clone()
+        circles[idx] = fine
+        score = score.clone()
+        score[idx] = torch.where(ok, fine_score, score[idx])
+    circles = torch.where(valid.reshape(-1, 1), circles, torch.zeros_like(circles)).view(b, k, 3)
+    score = torch.where(valid.reshape(-1), score, torch.zeros_like(score)).view(b, k)
+    # sorted by the final score, valid rows first
+    order = torch.argsort(torch.where(valid, score.detach(), torch.full_like(score.detach(), -1.0)), dim=1,
+                          descending=True)
+    return HoughResult(torch.gather(circles, 1, order[..., None].expand(-1, -1, 3)), torch.gather(score, 1, order),
+                       torch.gather(valid, 1, order))
 
 
 class CircleHough(nn.Module):
@@ -371,7 +446,7 @@ class CircleHough(nn.Module):
         super().__init__()
         self.radius_range = tuple(_check_radius_range(radius_range))
         allowed = {"max_circles", "min_distance", "threshold", "polarity", "low_threshold", "high_threshold",
-                   "sigma", "relative", "refine", "radius_step", "candidate_fraction", "skip_flat"}
+                   "sigma", "relative", "refine", "radius_step", "candidate_fraction", "skip_flat", "downsample"}
         unknown = set(options) - allowed
         if unknown:
             raise TypeError(f"CircleHough got unexpected option(s): {', '.join(sorted(unknown))}")
@@ -422,6 +497,34 @@ def _merge(parts: List[_Prepared], h: int, w: int, sizes: List[int]) -> _Prepare
     return _Prepared(EdgePoints(*(torch.cat(f) for f in fields)))
 
 
+def locate(pts: EdgePoints, h: int, w: int, c0: torch.Tensor, lo: float, hi: float, sign: float, coarse: bool,
+           refine: str, edge_sigma: Optional[float],
+           r0: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Stages 4-6 from approximate centres ``c0`` (B, C, 2): radius, fit, score.
+
+    ``coarse``: ``c0`` is only good to about a pixel (a downsampled
+    accumulator or a coarser image): two rounds of the fit with wide bands
+    first. ``r0`` (B, C): a known approximate radius, instead of the radial
+    histogram's. Returns ``(centres (B, C, 2), radii (B, C), scores (B, C))``.
+    """
+    margin = 4.0 if coarse else 3.0
+    win = gather_windows(pts, h, w, c0, lo - margin, hi + margin)
+    if r0 is None:
+        r0, _ = radial_histogram_radius(win, c0, lo, hi, sign)
+    if coarse:
+        c0, r0, _ = fit_circle(win, c0, r0, sign, bands=(3.0, 2.0))
+    if refine == "fit":
+        c1, r1, _ = fit_circle(win, c0, r0, sign)
+    else:
+        c1, r1 = c0, r0
+    if edge_sigma is not None:
+        # the gradient-magnitude ridge of a blurred disk lies inside the true
+        # edge by about (sigma^2 + 0.5) / (2 r) (0.5: the Sobel's own blur)
+        r1 = r1 + (edge_sigma ** 2 + 0.5) / (2.0 * r1.clamp_min(1.0))
+    score = circle_support(win, c1, r1, sign, max(8, int(math.ceil(math.pi * (hi + 1.0)))))
+    return c1, r1, score
+
+
 def _search(prep: _Prepared, b: int, h: int, w: int, r_min: float, r_max: float, k: int, min_distance: float,
             threshold: float, polarity: str, refine: str, radius_step: float, candidate_fraction: float,
             edge_sigma: Optional[float]) -> HoughResult:
@@ -450,20 +553,7 @@ def _search(prep: _Prepared, b: int, h: int, w: int, r_min: float, r_max: float,
         top_s, top = torch.topk(torch.where(keep, sc, torch.full_like(sc, -1.0)), min(n_keep, sc.shape[1]), dim=1)
         alive = top_s > 0
         c0 = torch.gather(c0, 1, top[..., None].expand(-1, -1, 2))
-        margin = 3.0 if f == 1 else 4.0
-        win = gather_windows(pts, h, w, c0, lo - margin, hi + margin)
-        r0, support = radial_histogram_radius(win, c0, lo, hi, sign)
-        if f > 1:  # a coarse accumulator peak: two rounds of the fit
-            c0, r0, _ = fit_circle(win, c0, r0, sign, bands=(3.0, 2.0))
-        if refine == "fit":
-            c1, r1, _ = fit_circle(win, c0, r0, sign)
-        else:
-            c1, r1 = c0, r0
-        if edge_sigma is not None:
-            # the gradient-magnitude ridge of a blurred disk lies inside the true
-            # edge by about (sigma^2 + 0.5) / (2 r) (0.5: the Sobel's own blur)
-            r1 = r1 + (edge_sigma ** 2 + 0.5) / (2.0 * r1.clamp_min(1.0))
-        score = circle_support(win, c1, r1, sign, max(8, int(math.ceil(math.pi * (hi + 1.0)))))
+        c1, r1, score = locate(pts, h, w, c0, lo, hi, sign, f > 1, refine, edge_sigma)
         ok = alive & (score >= threshold) & (r1 >= lo - 1.0) & (r1 <= hi + 1.0)
         ok = ok & torch.isfinite(c1).all(-1) & torch.isfinite(r1)
         cs.append(c1)

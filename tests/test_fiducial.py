@@ -194,3 +194,15 @@ def test_cpu_sub_batches_give_the_same_result(clean_run, monkeypatch):
     split = det(frames)
     for a, b in zip(whole, split):
         assert torch.equal(torch.nan_to_num(a, nan=-1.0), torch.nan_to_num(b, nan=-1.0))
+
+
+def test_area_downsample_does_not_modify_its_input_and_is_differentiable():
+    from e2h_torch._hough_refine import area_downsample
+
+    x = torch.rand(1, 3, 8, 10, dtype=torch.float64, requires_grad=True)
+    before = x.detach().clone()
+    out = area_downsample(x, 2)
+    assert torch.equal(x.detach(), before)
+    assert torch.autograd.gradcheck(lambda t: area_downsample(t, 2), (x,))
+    out.sum().backward()
+    assert torch.allclose(x.grad, torch.full_like(x, 0.25))

@@ -28,7 +28,9 @@ Gaussian of about 1 px, as this project's default ``sigma=1.0``):
   threshold=0.1)``, otherwise its defaults (sigma=1, edge thresholds, least-
   squares refinement); threshold 0.1 = a full circle of ~26 grey levels of
   edge contrast, low for the blurred cases as the peers' accumulator
-  thresholds are.
+  thresholds are; and the same with ``downsample=2`` (coarse-to-fine: found on
+  the image area-averaged by 2, located in full-resolution crops; images with
+  ``r_lo / 2 < 4`` px use ``downsample=1``).
 
 Speed (``--speed``): 720x1280 frames with 4 circles (r 15-35) on texture with
 rectangles, lines and noise; radius range 15-35; ms per frame (best of
@@ -103,12 +105,13 @@ def make_image(rng: np.random.Generator, condition: str, size: int = 160) -> Tup
 # --------------------------------------------------------------------------- methods
 
 
-def ours(img: np.ndarray, lo: float, hi: float) -> Optional[Tuple[float, float, float]]:
+def ours(img: np.ndarray, lo: float, hi: float, downsample: int = 1) -> Optional[Tuple[float, float, float]]:
     import torch
 
     from e2h_torch.hough import hough_circles
 
-    res = hough_circles(torch.from_numpy(img)[None, None], (lo, hi), max_circles=1, threshold=0.1)
+    f = downsample if lo / downsample >= 4.0 else 1  # the coarse-to-fine mode needs r_min / f >= 4
+    res = hough_circles(torch.from_numpy(img)[None, None], (lo, hi), max_circles=1, threshold=0.1, downsample=f)
     if not bool(res.valid[0, 0]):
         return None
     return tuple(float(v) for v in res.circles[0, 0])  # type: ignore[return-value]
@@ -145,6 +148,7 @@ def skimage_hough(img: np.ndarray, lo: float, hi: float) -> Optional[Tuple[float
 
 METHODS: Dict[str, Callable] = {
     "e2h_torch": ours,
+    "e2h_torch downsample=2": lambda i, lo, hi: ours(i, lo, hi, downsample=2),
     "cv2 HOUGH_GRADIENT": cv2_gradient,
     "cv2 HOUGH_GRADIENT_ALT": lambda i, lo, hi: cv2_gradient(i, lo, hi, alt=True),
     "skimage": skimage_hough,
@@ -220,14 +224,15 @@ def _speed_worker(method: str, repeat: int, threads: int) -> None:
     cv2.setNumThreads(threads)
     frames = make_frames(8)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
-    if method == "e2h_torch":
+    if method.startswith("e2h_torch"):
         from e2h_torch.hough import hough_circles
 
         x = torch.from_numpy(frames)[:, None]
+        f = 2 if method.endswith("downsample=2") else 1
 
         def run() -> int:
             with torch.inference_mode():
-                return int(hough_circles(x, (15, 35), max_circles=8, **SPEED_EDGE).valid.sum())
+                return int(hough_circles(x, (15, 35), max_circles=8, downsample=f, **SPEED_EDGE).valid.sum())
         per = 8
     elif method.startswith("cv2"):
         alt = method.endswith("ALT")
@@ -274,7 +279,7 @@ def skimage_frame(f: np.ndarray):
 
 def speed(repeat: int, threads: int) -> None:
     results = []
-    for method in ("e2h_torch", "cv2 HOUGH_GRADIENT", "cv2 HOUGH_GRADIENT_ALT", "skimage"):
+    for method in ("e2h_torch", "e2h_torch downsample=2", "cv2 HOUGH_GRADIENT", "cv2 HOUGH_GRADIENT_ALT", "skimage"):
         out = subprocess.run([sys.executable, os.path.abspath(__file__), "--worker", method, "--repeat",
                               str(repeat if method != "skimage" else 1), "--threads", str(threads)],
                              capture_output=True, text=True, check=True)
