@@ -448,3 +448,54 @@ def test_bad_tensors():
         CircleHough((4, 8), bogus=1)
     with pytest.raises(ValueError, match="r_min"):
         CircleHough((8, 4))
+
+
+# ----------------------------------------------------------------- coarse-to-fine (downsample > 1)
+
+
+def test_downsample_matches_full_resolution_and_finds_every_circle():
+    circles = [(60.37, 50.81, 20.0, 0.8), (150.2, 70.6, 14.3, 0.05), (110.5, 130.25, 26.1, 0.9)]
+    img = render(180, 220, circles, noise=2 / 255, texture=0.05, seed=3)
+    full = hough_circles(img, (12, 30), max_circles=5, threshold=0.1)  # the dark disk has a contrast of 0.15
+    coarse = hough_circles(img, (12, 30), max_circles=5, threshold=0.1, downsample=2)
+    assert int(coarse.valid[0].sum()) == 3
+    for cx, cy, r, _ in circles:
+        a, b = match(found(full), cx, cy, r), match(found(coarse), cx, cy, r)
+        assert a is not None and b is not None
+        tol = 0.1 if r != 14.3 else 0.25  # the low-contrast dark disk: less precise at any resolution
+        assert math.hypot(b[0] - cx, b[1] - cy) < tol and abs(b[2] - r) < 1.5 * tol  # full-resolution precision
+        assert math.hypot(b[0] - a[0], b[1] - a[1]) < 0.02 and abs(b[2] - a[2]) < 0.02
+    s = coarse.score[0]
+    assert torch.all(s[:-1] >= s[1:])  # sorted by score
+
+
+def test_downsample_uint8_rgb_batch_consistency_and_nothing_found():
+    a = render(120, 160, [(50.3, 60.6, 18.0, 0.9)], seed=1)
+    b = render(120, 160, [], seed=2)
+    x = (torch.cat([a, b]).repeat(1, 3, 1, 1) * 255).round().to(torch.uint8)
+    both = hough_circles(x, (10, 25), downsample=2)
+    assert both.circles.dtype == torch.float32
+    assert int(both.valid[0].sum()) == 1 and int(both.valid[1].sum()) == 0
+    alone = hough_circles(x[:1], (10, 25), downsample=2)
+    assert torch.equal(alone.circles[0], both.circles[0]) and torch.equal(alone.valid[0], both.valid[0])
+    c = both.circles[0, 0]
+    assert math.hypot(float(c[0]) - 50.3, float(c[1]) - 60.6) < 0.1
+
+
+def test_downsample_gradients_reach_the_input():
+    img = render(64, 64, [(31.4, 30.7, 12.0, 0.8)], dtype=torch.float64).requires_grad_(True)
+    res = hough_circles(img, (9, 16), max_circles=1, downsample=2)
+    assert bool(res.valid[0, 0])
+    g, = torch.autograd.grad(res.circles[0, 0, 0], img)
+    assert torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+@pytest.mark.parametrize("kwargs, exc, match_", [
+    ({"downsample": 0}, ValueError, "downsample"),
+    ({"downsample": 1.5}, TypeError, "downsample"),
+    ({"downsample": 4}, ValueError, "too coarse"),
+    ({"downsample": 2, "relative": True, "low_threshold": 0.1, "high_threshold": 0.2}, ValueError, "absolute"),
+])
+def test_downsample_bad_arguments(kwargs, exc, match_):
+    with pytest.raises(exc, match=match_):
+        hough_circles(torch.zeros(1, 1, 40, 40), (10, 20), **kwargs)
