@@ -229,7 +229,12 @@ def hough_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
         with torch.inference_mode():
             return hough_circles(g8, (15, 35), max_circles=8, low_threshold=lo, high_threshold=hi)
 
-    cases = [Case("hough", "e2h hough_circles r 15-35", True, b, ours)]
+    def ours_coarse_to_fine():
+        with torch.inference_mode():
+            return hough_circles(g8, (15, 35), max_circles=8, low_threshold=lo, high_threshold=hi, downsample=2)
+
+    cases = [Case("hough", "e2h hough_circles r 15-35", True, b, ours),
+             Case("hough", "e2h hough_circles downsample=2", True, b, ours_coarse_to_fine)]
     if device.type == "cpu":
         blurred = [cv2.GaussianBlur(g, (0, 0), 1.0) for g in grey]
         cases += [
@@ -329,6 +334,10 @@ MEMORY_SNIPPETS = {
     "e2h hough_circles r 15-35": ("from e2h_torch import hough_circles; from e2h_torch.colour import rgb_to_grey; "
                                   "x = (rgb_to_grey(X8) * 255).round().to(torch.uint8); "
                                   "run = lambda: hough_circles(x, (15, 35), low_threshold=50 / 2040, high_threshold=100 / 2040)"),
+    "e2h hough_circles downsample=2": ("from e2h_torch import hough_circles; from e2h_torch.colour import rgb_to_grey; "
+                                       "x = (rgb_to_grey(X8) * 255).round().to(torch.uint8); "
+                                       "run = lambda: hough_circles(x, (15, 35), low_threshold=50 / 2040, "
+                                       "high_threshold=100 / 2040, downsample=2)"),
     "e2h FiducialDetector": ("from e2h_torch.fiducial import FiducialDetector; det = FiducialDetector().eval(); x = X8; "
                              "run = lambda: det(x)"),
 }
