@@ -39,7 +39,7 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mkv", ".mov", ".m4v", ".ts", ".webm", ".mpg", ".mpeg", ".wmv")
 ENGINES = ("local", "ray")
@@ -474,7 +474,7 @@ def write_summary(out: Path, rows: Sequence[Mapping[str, Any]]) -> None:
             w.writerow([fmt(r.get(c, "")) for c in SUMMARY_COLUMNS])
     os.replace(tmp, out / "summary.csv")
     ok = sum(1 for r in rows if r.get("status") == "done")
-    lines = [f"# Archive summary", "", f"{ok} of {len(rows)} videos done.", "",
+    lines = ["# Archive summary", "", f"{ok} of {len(rows)} videos done.", "",
              "| " + " | ".join(SUMMARY_COLUMNS) + " |", "|" + "---|" * len(SUMMARY_COLUMNS)]
     for r in rows:
         cells = [Path(str(r.get("video", ""))).name if c == "video" else fmt(r.get(c, "")) for c in SUMMARY_COLUMNS]

@@ -254,7 +254,7 @@ def hough_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
                 return hough_circle_peaks(hough_circle(e, radii), radii, total_num_peaks=8)
 
             try:
-                import skimage  # noqa: F401
+                import skimage  # noqa: F401  (is it installed?)
 
                 cases.append(Case("hough", "skimage canny+hough_circle", False, b, skimage_run))
             except ImportError:

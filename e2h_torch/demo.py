@@ -11,7 +11,6 @@ picture of the first two stages (hybrid median, edges) on one frame.
 """
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Tuple

@@ -25,7 +25,7 @@ import torch
 
 from .changes import CameraChange, changes_columns
 from .io import write_csv
-from .pose import ERROR_NAMES, PoseResult, ReferencePose, read_tracks_csv
+from .pose import PoseResult, ReferencePose, read_tracks_csv
 from .tracking import Track
 
 __all__ = ["ERROR_LABELS", "error_table", "markdown_table", "write_table", "camera_columns", "changes_markdown",

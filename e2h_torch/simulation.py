@@ -18,8 +18,8 @@ below a pixel.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, replace
-from typing import Dict, Iterator, List, Optional, Tuple
+from dataclasses import asdict, dataclass, replace
+from typing import TYPE_CHECKING, Dict, Iterator, List, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -27,6 +27,11 @@ import torch.nn.functional as F
 from .calibration import DEFAULT_UM_PER_PX
 from .edges import gaussian_blur
 from .synthetic import composite, disk_coverage, rectangle_coverage, smooth_texture
+
+if TYPE_CHECKING:  # annotations only
+    from pathlib import Path
+
+    from .tracking import Track
 
 PROGRAMS = ("static", "rotation", "shift_rotate", "fine_shift")
 
@@ -292,7 +297,7 @@ def render_run(cfg: RunConfig, chunk_size: int = 16) -> Iterator[Tuple[torch.Ten
         columns (:data:`TRUTH_COLUMNS`) for those frames, as tensors of (T,).
     """
     truth = ground_truth(cfg)
-    n, h, w = cfg.n_frames, cfg.height, cfg.width
+    n, w = cfg.n_frames, cfg.width
     bed = _bed(cfg)
     pose = target_trajectory(cfg)
     cam = camera_trajectory(cfg)

@@ -7,10 +7,13 @@ average). Pixel centres are at integer coordinates, x = column, y = row.
 from __future__ import annotations
 
 import math
-from typing import Callable, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Callable, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
+
+if TYPE_CHECKING:  # annotations only
+    import numpy as np
 
 
 def _supersampled(

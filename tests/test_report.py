@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from e2h_torch.cli import main
 from e2h_torch.io import read_csv

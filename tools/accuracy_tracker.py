@@ -32,9 +32,8 @@ import math
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Optional
 
 import cv2
 import numpy as np
