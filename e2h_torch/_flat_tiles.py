@@ -29,7 +29,7 @@ from typing import Optional, Tuple
 import torch
 import torch.nn.functional as F
 
-from ._hough_vote import EdgePoints, flat_nonzero, points_at
+from ._hough_vote import EdgePoints, mask_pixels, points_at
 
 #: Tile side in pixels.
 TILE = 16
@@ -160,12 +160,7 @@ def tiled_edge_points(grey: torch.Tensor, low: float, high: float, sigma: float,
         masks.append(m.view(b, 1, h, w))
     edges = _hysteresis_run(masks[0], masks[1])
 
-    flat = flat_nonzero(edges)
-    hw = h * w
-    batch = torch.div(flat, hw, rounding_mode="floor")
-    rem = flat - batch * hw
-    yi = torch.div(rem, w, rounding_mode="floor")
-    xi = rem - yi * w
+    flat, batch, yi, xi = mask_pixels(edges)
     tile_id = torch.full((b, ny, nx), -1, dtype=torch.long, device=dev)
     tile_id[bi, ty, tx] = n
     t = tile_id[batch, torch.div(yi, tile, rounding_mode="floor"), torch.div(xi, tile, rounding_mode="floor")]

@@ -64,6 +64,16 @@ def flat_nonzero(mask: torch.Tensor) -> torch.Tensor:
     return nzw.index_select(0, sub >> 3).mul_(8).add_(sub & 7)
 
 
+def mask_pixels(mask: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The True pixels of a (B, 1, H, W) mask: ``(flat, image, row, column)`` index tensors, in flat order."""
+    h, w = mask.shape[-2:]
+    flat = flat_nonzero(mask)
+    batch = torch.div(flat, h * w, rounding_mode="floor")
+    rem = flat - batch * (h * w)
+    yi = torch.div(rem, w, rounding_mode="floor")
+    return flat, batch, yi, rem - yi * w
+
+
 def edge_points(
     magnitude: torch.Tensor,
     gx: torch.Tensor,
@@ -84,12 +94,7 @@ def edge_points(
     with respect to ``magnitude``, ``gx`` and ``gy``.
     """
     b_, _, h, w = gx.shape
-    flat = flat_nonzero(edges)
-    hw = h * w
-    batch = torch.div(flat, hw, rounding_mode="floor")
-    rem = flat - batch * hw
-    yi = torch.div(rem, w, rounding_mode="floor")
-    xi = rem - yi * w
+    flat, batch, yi, xi = mask_pixels(edges)
     return points_at(magnitude.reshape(-1), gx.reshape(-1), gy.reshape(-1), flat, w, batch, flat, xi, yi, h, w,
                      unit=unit, subpixel=subpixel)
 
