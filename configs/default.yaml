@@ -41,6 +41,7 @@ calibration:
 video:
   backend: auto                # auto, pyav or opencv
   batch_size: 32               # frames per batch through the detector
+  prefetch: 0                  # batches decoded ahead in a background thread (0: none); try 2 with a GPU
 
 pose:
   mode: segments               # first-frame, segments or per-frame

@@ -60,6 +60,10 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
         "backend": "auto",
         # Frames per batch through the detector.
         "batch_size": 32,
+        # Batches decoded ahead in a background thread while the detector runs (0: none).
+        # Useful when the detector runs on a GPU or the CPU has cores to spare; on 2
+        # cores decoding and the detector compete (150 720p frames: 70 -> 50 frames/s).
+        "prefetch": 0,
     },
     "pose": {
         # Correction: first-frame, segments (one per stretch between camera changes) or per-frame.

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import math
 import os
+import queue
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional, Union
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Mapping, Optional, Union
 
 import torch
 
@@ -165,6 +167,56 @@ def track_frames(detector: FiducialDetector, chunks, device: Union[str, torch.de
     return {k: torch.cat(v) for k, v in parts.items()}
 
 
+def prefetched(chunks: Iterable[Any], depth: int) -> Iterator[Any]:
+    """Iterate ``chunks`` with up to ``depth`` items produced ahead by a background thread.
+
+    Decoding (FFmpeg, which releases the GIL) then overlaps the detector's
+    work. Items come in order; an exception raised by the producer is raised
+    here, at the point it happened; if the consumer stops early the producer
+    is told to stop and joined. ``depth=0`` iterates in this thread.
+    """
+    if depth <= 0:
+        yield from chunks
+        return
+    q: "queue.Queue[Any]" = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    done = object()
+
+    def produce() -> None:
+        try:
+            for item in chunks:
+                while not stop.is_set():
+                    try:
+                        q.put((None, item), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put((None, done))
+        except BaseException as exc:  # handed to the consumer
+            q.put((exc, None))
+
+    thread = threading.Thread(target=produce, name="e2h-prefetch", daemon=True)
+    thread.start()
+    try:
+        while True:
+            exc, item = q.get()
+            if exc is not None:
+                raise exc
+            if item is done:
+                return
+            yield item
+    finally:
+        stop.set()
+        while thread.is_alive():  # unblock a producer waiting on a full queue
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                pass
+            thread.join(timeout=0.05)
+
+
 def track_video(
     path: Union[str, os.PathLike],
     *,
@@ -183,6 +235,8 @@ def track_video(
         detector: a detector to use instead of building one from ``config``.
         device: where the detector runs.
         batch_size: frames per batch (default: the config's ``video.batch_size``).
+            The next ``video.prefetch`` batches are decoded in a background
+            thread while the detector runs (:func:`prefetched`).
         progress: show progress on stderr (None: only on a terminal).
         on_frames: called with the number of frames after each batch (for
             progress reporting across processes).
@@ -197,6 +251,9 @@ def track_video(
     device = torch.device(device)
     det = (detector if detector is not None else FiducialDetector.from_config(cfg)).to(device).eval()
     bs = batch_size if batch_size is not None else cfg["video"]["batch_size"]
+    depth = cfg["video"].get("prefetch", 0)
+    if not isinstance(depth, int) or isinstance(depth, bool) or depth < 0:
+        raise ValueError(f"config video.prefetch must be an integer >= 0, got {depth!r}")
     reader = VideoReader(path, chunk_size=bs, backend=cfg["video"]["backend"], on_error="stop")
     with reader:
         bar = _Progress(reader.info.frame_count, Path(path).name,
@@ -207,7 +264,7 @@ def track_video(
                 on_frames(n)
 
         try:
-            cols = track_frames(det, reader, device, on_chunk=on_chunk)
+            cols = track_frames(det, prefetched(reader, depth), device, on_chunk=on_chunk)
         finally:
             bar.close()
     cal = Calibration(cfg["calibration"]["um_per_px"])
