@@ -125,6 +125,9 @@ class FiducialDetector(nn.Module):
 
     Shape:
         - Input: (T, 3, H, W) RGB frames, uint8 or float in [0, 1], any device.
+          On CPU, batches of more than :data:`CPU_CHUNK` frames are run in
+          sub-batches of that size (the same values; their intermediates then
+          stay in cache).
         - Output: :class:`FiducialResult` with tensors on the input's device.
     """
 

@@ -53,6 +53,19 @@ def test_hough(device, dtype):
     assert torch.allclose(out.circles.cpu().double()[out.valid.cpu()], ref.circles[ref.valid], atol=1e-3)
 
 
+@pytest.mark.parametrize("mode", [{"downsample": 2}, {"skip_flat": True}])
+@pytest.mark.parametrize("dtype", [torch.uint8, torch.float32, torch.float64])
+def test_hough_coarse_to_fine_and_flat_tiles(device, dtype, mode):
+    cover = disk_coverage(120, 160, 70.37, 54.81, 20.0)
+    x = cover[None, None] if dtype != torch.uint8 else (cover * 255).round().to(torch.uint8)[None, None]
+    x = x if dtype == torch.uint8 else x.to(dtype)
+    ref = hough_circles(x if dtype == torch.uint8 else x.double(), (15, 25), max_circles=2, **mode)
+    out = hough_circles(x.to(device), (15, 25), max_circles=2, **mode)
+    assert out.circles.device.type == torch.device(device).type
+    assert torch.equal(out.valid.cpu(), ref.valid) and int(ref.valid.sum()) == 1
+    assert torch.allclose(out.circles.cpu().double()[out.valid.cpu()], ref.circles.double()[ref.valid], atol=1e-3)
+
+
 @pytest.mark.parametrize("dtype", FLOATS)
 def test_colour_evidence(device, dtype, frames):
     x = frames[:1].double() / 255
