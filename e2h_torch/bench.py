@@ -71,6 +71,9 @@ def timed(fn: Callable[[], object], repeat: int, device: torch.device) -> float:
     return statistics.median(times) * 1e3
 
 
+#: Run-wide options of the benchmark (set by :func:`run`).
+OPTIONS = {"compile": False}
+
 _SYNC_OPS = {"_local_scalar_dense", "nonzero", "masked_select", "unique", "_unique", "_unique2",
              "unique_consecutive", "unique_dim", "repeat_interleave", "equal", "is_nonzero"}
 
@@ -151,6 +154,10 @@ def median_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
         Case("median", "e2h hybrid_median_blur k=3 uint8", True, b, lambda: hybrid_median_blur(x8, 3)),
         Case("median", "e2h hybrid_median_blur k=7 uint8", True, b, lambda: hybrid_median_blur(x8, 7)),
     ]
+    if OPTIONS["compile"]:  # one fused kernel (docs/learning.md); compiled on the warm-up call
+        compiled = torch.compile(hybrid_median_blur, dynamic=False)
+        cases.append(Case("median", "e2h hybrid_median_blur k=5 float32 compiled", True, b,
+                          lambda: compiled(xf, 5)))
     if device.type == "cpu":
         cases.append(Case("median", "cv2.medianBlur 5 uint8", False, b, lambda: [cv2.medianBlur(f, 5) for f in frames]))
     if b == 1:  # kornia's median unfolds 25 values per pixel: ~2 GB at batch 8
@@ -277,6 +284,15 @@ def detector_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
             return det(x)
 
     cases = [Case("detector", "e2h FiducialDetector", True, b, ours)]
+    if OPTIONS["compile"]:
+        print("# compiling FiducialDetector: about 60 graphs, minutes on a CPU (docs/learning.md)", flush=True)
+        compiled = torch.compile(det, dynamic=False)
+
+        def ours_compiled():
+            with torch.no_grad():  # compiled under no_grad, as docs/learning.md measures it
+                return compiled(x)
+
+        cases.append(Case("detector", "e2h FiducialDetector compiled", True, b, ours_compiled))
     if device.type == "cpu":
         cases += [Case("detector", "cv2 median+HSV+HoughCircles", False, b, lambda: cv2_hough(frames, 15, 35)),
                   Case("detector", "cv2 HSV+contour moments", False, b, lambda: cv2_moments(frames, 15, 35))]
@@ -390,6 +406,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: as set)")
     p.add_argument("--memory", action="store_true", help="also measure peak memory at the largest batch")
     p.add_argument("--no-syncs", action="store_true", help="do not count host synchronisations")
+    p.add_argument("--compile", action="store_true",
+                   help="also time torch.compile'd filter and detector (the detector takes minutes to compile on CPU)")
     p.add_argument("--json", default=None, help="write the results to this JSON file")
 
 
@@ -401,6 +419,7 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 def run(args: argparse.Namespace, error: Callable[[str], None]) -> int:
     """Run the benchmark with parsed ``args``; ``error(message)`` reports a bad option."""
+    OPTIONS["compile"] = bool(getattr(args, "compile", False))
     import cv2
 
     if args.threads:

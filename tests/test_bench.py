@@ -39,3 +39,9 @@ def test_bench_bad_options(args, match, capsys):
     with pytest.raises(SystemExit):
         main(["bench", *args])
     assert match in capsys.readouterr().err
+
+
+def test_bench_compile_option_adds_a_compiled_case(capsys):
+    assert main(["bench", "--stages", "median", "--batch", "1", "--repeat", "1", "--compile", "--no-syncs"]) == 0
+    out = capsys.readouterr().out
+    assert "e2h hybrid_median_blur k=5 float32 compiled" in out and "host syncs" not in out
