@@ -299,6 +299,28 @@ def detector_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
     return cases
 
 
+def colour_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    """Red and blue ink maps of full 720p frames: chromaticity evidence vs OpenCV HSV thresholds."""
+    import cv2
+
+    from e2h_torch.fiducial import ColourSegmenter
+    from e2h_torch.peers import hsv_masks
+
+    b = frames.shape[0]
+    seg = ColourSegmenter().to(device)
+    x8 = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous().to(device)
+
+    def ours():
+        with torch.inference_mode():
+            return seg(x8)
+
+    cases = [Case("colour", "e2h ColourSegmenter (2 maps)", True, b, ours)]
+    if device.type == "cpu":
+        cases.append(Case("colour", "cv2 BGR->HSV + 2 inRange masks", False, b,
+                          lambda: [hsv_masks(cv2.cvtColor(f, cv2.COLOR_RGB2BGR)) for f in frames]))
+    return cases
+
+
 def decode_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
     """Decoding an H.264 720p video of the frames (reported apart from the processing)."""
     import tempfile
@@ -337,6 +359,7 @@ STAGES: Dict[str, Callable[[np.ndarray, torch.device], List[Case]]] = {
     "canny": canny_cases,
     "hysteresis": hysteresis_cases,
     "hough": hough_cases,
+    "colour": colour_cases,
     "detector": detector_cases,
     "decode": decode_cases,
     "pose": pose_cases,

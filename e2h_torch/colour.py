@@ -49,6 +49,9 @@ def rgb_to_grey(input: torch.Tensor) -> torch.Tensor:
     return BT601_WEIGHTS[0] * r + BT601_WEIGHTS[1] * g + BT601_WEIGHTS[2] * b
 
 
+#: Pixels per sub-batch of :func:`evidence_maps` on CPU (one 720p frame, or four at half resolution).
+_CPU_CHUNK_PIXELS = 720 * 1280
+
 #: The ``eps`` of :func:`chromaticity`.
 _CHROMA_EPS = 1e-3
 
@@ -128,6 +131,12 @@ def evidence_maps(input: torch.Tensor, colours: Sequence[str], thresholds: Seque
     differences of its channels are exact in int16 and the scale 1/255 is
     folded into the constants (the same values up to float rounding).
     """
+    b, _, h, w = input.shape
+    if input.device.type == "cpu" and b > 1 and b * h * w > _CPU_CHUNK_PIXELS and not torch.compiler.is_compiling():
+        # sub-batches whose (B, 1, H, W) float intermediates stay in cache: several times faster on CPU
+        step = max(1, _CPU_CHUNK_PIXELS // (h * w))
+        return torch.cat([evidence_maps(input[i : i + step], colours, thresholds, softnesses, min_brightness)
+                          for i in range(0, b, step)], dim=0)
     if input.dtype == torch.uint8:
         scale = 255.0
         planes = [input[:, i : i + 1] for i in range(3)]

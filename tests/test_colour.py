@@ -95,3 +95,13 @@ def test_uint8_evidence_equals_float_evidence_and_reference():
         assert torch.allclose(colour_evidence(xf, colour), ref, atol=1e-12)
         out8 = colour_evidence(x8, colour)
         assert out8.dtype == torch.float32 and torch.allclose(out8.double(), ref, atol=1e-5)
+
+
+def test_cpu_sub_batches_give_the_same_evidence(monkeypatch):
+    import e2h_torch.colour as colour
+
+    x = torch.randint(0, 256, (5, 3, 12, 16), dtype=torch.uint8, generator=torch.Generator().manual_seed(4))
+    whole = colour.evidence_maps(x, ("red", "blue"), (0.2, 0.25), (0.04, 0.05), 0.06)
+    monkeypatch.setattr(colour, "_CPU_CHUNK_PIXELS", 2 * 12 * 16)  # sub-batches of 2, 2 and 1 frames
+    split = colour.evidence_maps(x, ("red", "blue"), (0.2, 0.25), (0.04, 0.05), 0.06)
+    assert split.shape == (5, 2, 12, 16) and torch.equal(whole, split)
