@@ -129,6 +129,16 @@ def _to_host(func, args, kwargs) -> bool:
     return dev is not None and torch.device(dev).type == "cpu"
 
 
+def device_peak_mb(fn: Callable[[], object], device: torch.device) -> float:
+    """Peak CUDA memory allocated during one call of ``fn``, above what was allocated before, in MB."""
+    torch.cuda.synchronize(device)
+    before = torch.cuda.memory_allocated(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    fn()
+    torch.cuda.synchronize(device)
+    return (torch.cuda.max_memory_allocated(device) - before) / 2**20
+
+
 def make_frames(batch: int) -> np.ndarray:
     from e2h_torch.synthetic import fiducial_frame
 
@@ -427,7 +437,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeat", type=int, default=7, help="timed calls per case (the median is reported)")
     p.add_argument("--device", default="cpu", help="torch device for this project's cases (peers run on CPU)")
     p.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: as set)")
-    p.add_argument("--memory", action="store_true", help="also measure peak memory at the largest batch")
+    p.add_argument("--memory", action="store_true",
+                   help="also measure peak memory: resident (CPU, at the largest batch) and, on CUDA, device memory")
     p.add_argument("--no-syncs", action="store_true", help="do not count host synchronisations")
     p.add_argument("--compile", action="store_true",
                    help="also time torch.compile'd filter and detector (the detector takes minutes to compile on CPU)")
@@ -473,6 +484,8 @@ def run(args: argparse.Namespace, error: Callable[[str], None]) -> int:
                 case.ms_per_frame = timed(case.run, args.repeat, device) / (case.frames or b)
                 if case.ours and not args.no_syncs:
                     case.extra["syncs_per_call"] = count_syncs(case.run)
+                if case.ours and args.memory and device.type == "cuda":
+                    case.extra["device_peak_mb"] = device_peak_mb(case.run, device)
                 results.append(case)
     if args.memory:
         bmax = max(batches)
@@ -497,6 +510,8 @@ def run(args: argparse.Namespace, error: Callable[[str], None]) -> int:
                     line += "".join(f" {c.ms_per_frame / pc.ms_per_frame:25.3f}x" for pc in peers)
                 if "syncs_per_call" in c.extra:
                     line += f"   host syncs {c.extra['syncs_per_call']}/call"
+                if "device_peak_mb" in c.extra:
+                    line += f"   device peak {c.extra['device_peak_mb']:.1f} MB"
                 if "extra_mb" in c.extra:
                     line += f"   peak extra {c.extra['extra_mb']:.1f} MB = {c.extra['extra_in_inputs']:.2f} x input"
                 print(line)
