@@ -114,6 +114,7 @@ from torch import nn
 
 from ._checks import FLOAT_DTYPES, IMAGE_DTYPES, check_choice, check_image, check_number, check_same_device, check_tensor
 from ._flat_tiles import tiled_edge_points
+from .edges import _check_finite
 from ._hough_refine import area_downsample, crop_size, crops, refine_in_crops, to_full_resolution
 from ._hough_peaks import accumulator_peaks, centroid3, greedy_min_distance
 from ._hough_radius import circle_support, fit_circle, gather_windows, radial_histogram_radius
@@ -375,6 +376,7 @@ def _hough_grey(grey: torch.Tensor, r_min: float, r_max: float, min_distance: fl
         part = grey[i:i + step]
         pts = None
         if skip_flat and not relative:
+            _check_finite(part)  # the dense path checks inside edge_features
             pts = tiled_edge_points(part, float(low_threshold), float(high_threshold), float(sigma), unit)
         if pts is not None:
             parts.append(_Prepared(pts))

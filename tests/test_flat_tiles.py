@@ -71,3 +71,11 @@ def test_gradients_match_dense():
 def test_bad_flag():
     with pytest.raises(TypeError, match="skip_flat"):
         hough_circles(torch.zeros(1, 1, 8, 8), (2, 4), skip_flat=1)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_input_is_rejected(bad):
+    x = torch.zeros(1, 1, 100, 100)
+    x[0, 0, 5, 5] = bad
+    with pytest.raises(ValueError, match="finite"):
+        hough_circles(x, (10, 20), skip_flat=True)
