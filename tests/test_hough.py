@@ -237,6 +237,9 @@ def test_batch_consistency_and_module():
     out = mod(imgs)
     assert torch.equal(out.circles, batch.circles) and torch.equal(out.valid, batch.valid)
     assert "radius_range=(10.0, 22.0)" in repr(mod)
+    fast = CircleHough(radius_range=(10, 22), max_circles=4, downsample=2, skip_flat=True)(imgs)
+    assert torch.equal(fast.valid, hough_circles(imgs, (10, 22), max_circles=4, downsample=2).valid)
+    assert "downsample=2" in repr(CircleHough(radius_range=(10, 22), downsample=2))
 
 
 def test_rgb_uint8_and_empty_batch():
