@@ -470,8 +470,9 @@ def _gaussian_taps(sigma: float) -> List[float]:
 
 
 #: Elements of one strip of :func:`_edge_features` on CPU per intra-op thread: its ten buffers stay
-#: in (about) L2 cache, and strips are large enough that the per-operation overhead stays moderate.
-_STRIP_ELEMENTS = 1 << 16
+#: in (about) L2/L3 cache, and strips are large enough that the per-operation overhead stays
+#: moderate (1 << 17 measured 3-10% faster than 1 << 16 at 720p and at 360x640 on 2 cores).
+_STRIP_ELEMENTS = 1 << 17
 
 
 def _edge_features(input: torch.Tensor, low: float, high: float, sigma: float, relative: bool,
