@@ -548,6 +548,8 @@ def _edge_features(input: torch.Tensor, low: float, high: float, sigma: float, r
             strip_elements = _STRIP_ELEMENTS * torch.get_num_threads()
     if strip_elements > 0:
         group, rows = 1, max(1, min(h, strip_elements // (w + 2)))
+        if rows == h:  # small images (crops): several whole images per strip, fewer operations
+            group = max(1, min(b, strip_elements // ((h + 2) * (w + 2))))
     else:  # one strip: the whole batch
         group, rows = b, h
     scratch = _Scratch(dtype, device)

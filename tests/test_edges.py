@@ -546,11 +546,12 @@ def _all_outputs(x, strip_elements, **kw):
 @pytest.mark.parametrize("kind", ["uint8", "float32", "float64", "rgb"])
 @pytest.mark.parametrize("relative", [False, True])
 def test_strip_size_does_not_change_results(sigma, kind, relative):
-    x = _batch(2, 3 if kind == "rgb" else 1, seed=5, h=37, w=23)
+    x = _batch(3, 3 if kind == "rgb" else 1, seed=5, h=37, w=23)
     x = to_uint8(x) if kind == "uint8" else x.double() if kind == "float64" else x
     low, high = (0.1, 0.3) if relative else (0.02, 0.05)
     whole = _all_outputs(x, 10 ** 9, sigma=sigma, relative=relative, low=low, high=high)
-    for strip_elements in (1, 25, 100, 26 * 5, 0):  # 1 row per strip, 1, 4, 5 rows (37 = 7 * 5 + 2), the batch
+    # 1 row per strip, 1, 4, 5 rows (37 = 7 * 5 + 2), one whole image, two whole images (3 = 2 + 1), the batch
+    for strip_elements in (1, 25, 100, 26 * 5, 39 * 25, 2 * 39 * 25, 0):
         strips = _all_outputs(x, strip_elements, sigma=sigma, relative=relative, low=low, high=high)
         for a, b in zip(strips, whole):
             assert torch.equal(a, b), strip_elements
