@@ -26,6 +26,7 @@ minus the output itself, in MB and in multiples of the input's size.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -168,8 +169,8 @@ def median_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
         compiled = torch.compile(hybrid_median_blur, dynamic=False)
         cases.append(Case("median", "e2h hybrid_median_blur k=5 float32 compiled", True, b,
                           lambda: compiled(xf, 5)))
-    if device.type == "cpu":
-        cases.append(Case("median", "cv2.medianBlur 5 uint8", False, b, lambda: [cv2.medianBlur(f, 5) for f in frames]))
+    # OpenCV / scikit-image peers run on the CPU whatever --device is
+    cases.append(Case("median", "cv2.medianBlur 5 uint8", False, b, lambda: [cv2.medianBlur(f, 5) for f in frames]))
     if b == 1:  # kornia's median unfolds 25 values per pixel: ~2 GB at batch 8
         cases.append(Case("median", "kornia median_blur 5x5 float32", False, b, lambda: kornia.filters.median_blur(xf, 5)))
     return cases
@@ -195,13 +196,13 @@ def canny_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
         Case("canny", "e2h canny sigma=0 uint8", True, b, lambda: canny(g8, elo, ehi, sigma=0.0)),
         Case("canny", "e2h canny sigma=1 uint8", True, b, lambda: canny(g8, elo, ehi, sigma=1.0)),
     ]
-    if device.type == "cpu":
-        cases += [
-            Case("canny", "cv2.Canny L2 (no blur)", False, b,
-                 lambda: [cv2.Canny(g, lo, hi, L2gradient=True) for g in grey]),
-            Case("canny", "cv2.GaussianBlur s=1 + cv2.Canny L2", False, b,
-                 lambda: [cv2.Canny(cv2.GaussianBlur(g, (7, 7), 1.0), lo, hi, L2gradient=True) for g in grey]),
-        ]
+    # OpenCV / scikit-image peers run on the CPU whatever --device is
+    cases += [
+        Case("canny", "cv2.Canny L2 (no blur)", False, b,
+             lambda: [cv2.Canny(g, lo, hi, L2gradient=True) for g in grey]),
+        Case("canny", "cv2.GaussianBlur s=1 + cv2.Canny L2", False, b,
+             lambda: [cv2.Canny(cv2.GaussianBlur(g, (7, 7), 1.0), lo, hi, L2gradient=True) for g in grey]),
+    ]
     cases.append(Case("canny", "kornia canny sigma=1 float32", False, b,
                       lambda: kornia.filters.canny(gf, elo * 8, ehi * 8, kernel_size=(7, 7), sigma=(1.0, 1.0))))
     return cases
@@ -252,30 +253,28 @@ def hough_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
 
     cases = [Case("hough", "e2h hough_circles r 15-35", True, b, ours),
              Case("hough", "e2h hough_circles downsample=2", True, b, ours_coarse_to_fine)]
-    if device.type == "cpu":
-        blurred = [cv2.GaussianBlur(g, (0, 0), 1.0) for g in grey]
-        cases += [
-            Case("hough", "cv2.HoughCircles GRADIENT", False, b, lambda: [cv2.HoughCircles(
-                g, cv2.HOUGH_GRADIENT, 1, 15, param1=100, param2=15, minRadius=15, maxRadius=35) for g in blurred]),
-            Case("hough", "cv2.HoughCircles GRADIENT_ALT", False, b, lambda: [cv2.HoughCircles(
-                g, cv2.HOUGH_GRADIENT_ALT, 1.5, 15, param1=300, param2=0.8, minRadius=15, maxRadius=35)
-                for g in blurred]),
-        ]
-        if b == 1:
-            def skimage_run():
-                from skimage.feature import canny as sk_canny
-                from skimage.transform import hough_circle, hough_circle_peaks
+    # OpenCV / scikit-image peers run on the CPU whatever --device is
+    blurred = [cv2.GaussianBlur(g, (0, 0), 1.0) for g in grey]
+    cases += [
+        Case("hough", "cv2.HoughCircles GRADIENT", False, b, lambda: [cv2.HoughCircles(
+            g, cv2.HOUGH_GRADIENT, 1, 15, param1=100, param2=15, minRadius=15, maxRadius=35) for g in blurred]),
+        Case("hough", "cv2.HoughCircles GRADIENT_ALT", False, b, lambda: [cv2.HoughCircles(
+            g, cv2.HOUGH_GRADIENT_ALT, 1.5, 15, param1=300, param2=0.8, minRadius=15, maxRadius=35)
+            for g in blurred]),
+    ]
+    if b == 1:
+        def skimage_run():
+            from skimage.feature import canny as sk_canny
+            from skimage.transform import hough_circle, hough_circle_peaks
 
-                e = sk_canny(grey[0].astype(np.float64) / 255.0, sigma=1.0, low_threshold=0.05, high_threshold=0.1)
-                radii = np.arange(15, 36)
-                return hough_circle_peaks(hough_circle(e, radii), radii, total_num_peaks=8)
+            e = sk_canny(grey[0].astype(np.float64) / 255.0, sigma=1.0, low_threshold=0.05, high_threshold=0.1)
+            radii = np.arange(15, 36)
+            return hough_circle_peaks(hough_circle(e, radii), radii, total_num_peaks=8)
 
-            try:
-                import skimage  # noqa: F401  (is it installed?)
-
-                cases.append(Case("hough", "skimage canny+hough_circle", False, b, skimage_run))
-            except ImportError:
-                print("# skipped scikit-image hough_circle: scikit-image is not installed (pip install '.[dev]')")
+        if importlib.util.find_spec("skimage") is not None:
+            cases.append(Case("hough", "skimage canny+hough_circle", False, b, skimage_run))
+        else:
+            print("# skipped scikit-image hough_circle: scikit-image is not installed (pip install '.[dev]')")
     return cases
 
 
@@ -303,9 +302,9 @@ def detector_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
                 return compiled(x)
 
         cases.append(Case("detector", "e2h FiducialDetector compiled", True, b, ours_compiled))
-    if device.type == "cpu":
-        cases += [Case("detector", "cv2 median+HSV+HoughCircles", False, b, lambda: cv2_hough(frames, 15, 35)),
-                  Case("detector", "cv2 HSV+contour moments", False, b, lambda: cv2_moments(frames, 15, 35))]
+    # OpenCV / scikit-image peers run on the CPU whatever --device is
+    cases += [Case("detector", "cv2 median+HSV+HoughCircles", False, b, lambda: cv2_hough(frames, 15, 35)),
+              Case("detector", "cv2 HSV+contour moments", False, b, lambda: cv2_moments(frames, 15, 35))]
     return cases
 
 
@@ -325,9 +324,9 @@ def colour_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
             return seg(x8)
 
     cases = [Case("colour", "e2h ColourSegmenter (2 maps)", True, b, ours)]
-    if device.type == "cpu":
-        cases.append(Case("colour", "cv2 BGR->HSV + 2 inRange masks", False, b,
-                          lambda: [hsv_masks(cv2.cvtColor(f, cv2.COLOR_RGB2BGR)) for f in frames]))
+    # OpenCV / scikit-image peers run on the CPU whatever --device is
+    cases.append(Case("colour", "cv2 BGR->HSV + 2 inRange masks", False, b,
+                      lambda: [hsv_masks(cv2.cvtColor(f, cv2.COLOR_RGB2BGR)) for f in frames]))
     return cases
 
 
@@ -435,7 +434,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated, from {', '.join(STAGES)}")
     p.add_argument("--batch", default="1,8", help="comma-separated batch sizes")
     p.add_argument("--repeat", type=int, default=7, help="timed calls per case (the median is reported)")
-    p.add_argument("--device", default="cpu", help="torch device for this project's cases (peers run on CPU)")
+    p.add_argument("--device", default="cpu",
+                   help="torch device for this project's cases (OpenCV and scikit-image peers run on the CPU; "
+                        "kornia's on the device)")
     p.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: as set)")
     p.add_argument("--memory", action="store_true",
                    help="also measure peak memory: resident (CPU, at the largest batch) and, on CUDA, device memory")
