@@ -145,19 +145,19 @@ def evidence_maps(input: torch.Tensor, colours: Sequence[str], thresholds: Seque
         total += planes[2]
         denom = total.to(torch.float32).add_(_CHROMA_EPS * scale)
 
-        def difference(own: int, a: int, b: int) -> torch.Tensor:
-            return planes[own].to(torch.int16).sub_(torch.maximum(planes[a], planes[b]))
+        def difference(own: int, other1: int, other2: int) -> torch.Tensor:
+            return planes[own].to(torch.int16).sub_(torch.maximum(planes[other1], planes[other2]))
     else:
         scale = 1.0
         total = input.sum(dim=1, keepdim=True)
         denom = total + _CHROMA_EPS
 
-        def difference(own: int, a: int, b: int) -> torch.Tensor:
-            return input[:, own : own + 1] - torch.maximum(input[:, a : a + 1], input[:, b : b + 1])
+        def difference(own: int, other1: int, other2: int) -> torch.Tensor:
+            return input[:, own : own + 1] - torch.maximum(input[:, other1 : other1 + 1], input[:, other2 : other2 + 1])
     lit = torch.sigmoid((total * (1.0 / (3.0 * scale)) - min_brightness) * (4.0 / min_brightness))
     maps = []
     for colour, threshold, softness in zip(colours, thresholds, softnesses):
-        own, (a, b) = _COLOUR_CHANNELS[colour]
-        excess = difference(own, a, b) / denom
+        own, others = _COLOUR_CHANNELS[colour]
+        excess = difference(own, *others) / denom
         maps.append(torch.sigmoid((excess - threshold) / softness) * lit)
     return maps[0] if len(maps) == 1 else torch.cat(maps, dim=1)

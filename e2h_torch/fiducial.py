@@ -16,9 +16,10 @@
    filter's radius (so it equals the crop of the full-resolution filtered
    frame, replicate border included); Canny edges of the crop's luma (``refine_on=
    "luma"``, the sharpest signal: chroma is subsampled by video codecs) or of
-   its colour evidence (``"colour"``), and a Hough transform restricted to
-   radii within ``fine_radius_margin`` of the coarse radius whose least-squares
-   circle fit gives the sub-pixel centre and radius;
+   its colour evidence (``"colour"``), and a least-squares circle fit to its
+   edge points started from the coarse circle (no voting), accepted within
+   ``fine_radius_margin`` of the coarse centre and radius, gives the
+   sub-pixel centre and radius (the coarse circle is kept otherwise);
 5. ``theta_deg = atan2(y_red - y_blue, x_red - x_blue)`` in degrees.
 
 ``coarse_to_fine=False`` runs steps 1-3 at full resolution (``downsample`` is
@@ -114,8 +115,8 @@ class FiducialDetector(nn.Module):
         min_score: minimum Hough score of a disk (about the visible fraction
             of its perimeter); below it the disk is reported missing.
         refine_on: ``"luma"`` or ``"colour"`` (which image the fine circle fit uses).
-        fine_radius_margin: the fine stage searches radii within this many
-            pixels of the coarse radius.
+        fine_radius_margin: the fine stage's fit is accepted within this
+            many pixels of the coarse centre and radius.
         sigma: Gaussian sigma (px) of the edge detector, at each stage's resolution.
         low_threshold, high_threshold: Canny thresholds on the evidence maps
             (evidence per pixel).

@@ -318,7 +318,8 @@ def hough_circles(
             around it (radius window: the coarse radius +- ``1.5 *
             downsample`` px; the edge thresholds are the same). Validity
             comes from the coarse stage; centre, radius and score from the
-            fine one where it finds the circle. Several times faster on large
+            fine one where it finds the circle (the fine stage is always a
+            least-squares fit, whatever ``refine``). Several times faster on large
             frames, with the full-resolution precision; circles closer than
             a few pixels or below about 4 px of radius at the coarse scale are
             not separated. ``r_min / downsample`` must be >= 4; absolute
