@@ -27,7 +27,7 @@ fiducial:
   downsample: 2
   min_score: 0.45              # about the visible fraction of the perimeter (~40% of the disk visible)
   refine_on: luma              # luma or colour: the image the sub-pixel fit uses
-  fine_radius_margin: 3.0      # px around the coarse radius
+  fine_radius_margin: 3.0      # px: the fine fit is accepted this close to the coarse centre and radius
   sigma: 1.0                   # edge smoothing, px
   low_threshold: 0.05          # Canny on the evidence maps
   high_threshold: 0.12

@@ -347,6 +347,27 @@ def decode_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
     return [Case("decode", f"decode H.264 ({be})", True, b, lambda be=be: decode(be)) for be in ("pyav", "opencv")]
 
 
+def track_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
+    """``track_video`` on an H.264 720p video of 4 batches of the frames, decoding included,
+    without and with the decode-ahead thread (config ``video.prefetch``)."""
+    import tempfile
+
+    from e2h_torch.config import load_config
+    from e2h_torch.io import write_video
+    from e2h_torch.tracking import track_video
+
+    b = frames.shape[0]
+    path = os.path.join(tempfile.mkdtemp(), "track.mp4")
+    write_video(path, torch.from_numpy(np.concatenate([frames] * 4)).permute(0, 3, 1, 2).contiguous(), fps=25, crf=18)
+
+    def track(depth: int):
+        return track_video(path, config=load_config(overrides={"video": {"prefetch": depth}}), device=device,
+                           batch_size=b)
+
+    return [Case("track", f"e2h track_video, prefetch {d}", True, b, lambda d=d: track(d), frames=4 * b)
+            for d in (0, 2)]
+
+
 def pose_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
     """ReferencePose on a whole run (1000 frames, from ground truth), per frame."""
     from e2h_torch.pose import ReferencePose
@@ -371,6 +392,7 @@ STAGES: Dict[str, Callable[[np.ndarray, torch.device], List[Case]]] = {
     "colour": colour_cases,
     "detector": detector_cases,
     "decode": decode_cases,
+    "track": track_cases,
     "pose": pose_cases,
 }
 

@@ -62,7 +62,7 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
         "batch_size": 32,
         # Batches decoded ahead in a background thread while the detector runs (0: none).
         # Useful when the detector runs on a GPU or the CPU has cores to spare; on 2
-        # cores decoding and the detector compete (150 720p frames: 70 -> 50 frames/s).
+        # cores decoding and the detector compete (`e2h-torch bench --stages track`).
         "prefetch": 0,
     },
     "pose": {

@@ -471,7 +471,8 @@ def _gaussian_taps(sigma: float) -> List[float]:
 
 #: Elements of one strip of :func:`_edge_features` on CPU per intra-op thread: its ten buffers stay
 #: in (about) L2/L3 cache, and strips are large enough that the per-operation overhead stays
-#: moderate (1 << 17 measured 3-10% faster than 1 << 16 at 720p and at 360x640 on 2 cores).
+#: moderate (1 << 17 was a few per cent faster than 1 << 16 at 720p and 360x640 on 2 cores, timed
+#: with ``e2h-torch bench --stages canny``).
 _STRIP_ELEMENTS = 1 << 17
 
 

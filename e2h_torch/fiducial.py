@@ -44,8 +44,9 @@ from .hough import hough_circles
 __all__ = ["FiducialResult", "FiducialDetector", "ColourSegmenter"]
 
 COLOURS = ("red", "blue")
-#: Frames per sub-batch on CPU: larger batches are split (64 frames of 720p: 14.4 ->
-#: 11.2 ms per frame on 2 cores), as their intermediates then stay in cache.
+#: Frames per sub-batch on CPU: larger batches are split, as their intermediates then
+#: stay in cache (`e2h-torch bench --stages detector --batch 8,32`: batch 32 runs at the
+#: per-frame cost of batch 8 or below).
 CPU_CHUNK = 8
 
 

@@ -45,3 +45,11 @@ def test_bench_compile_option_adds_a_compiled_case(capsys):
     assert main(["bench", "--stages", "median", "--batch", "1", "--repeat", "1", "--compile", "--no-syncs"]) == 0
     out = capsys.readouterr().out
     assert "e2h hybrid_median_blur k=5 float32 compiled" in out and "host syncs" not in out
+
+
+def test_bench_track_stage_times_both_prefetch_settings(tmp_path):
+    out = tmp_path / "track.json"
+    assert main(["bench", "--stages", "track", "--batch", "1", "--repeat", "1", "--no-syncs", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert sorted(r["name"] for r in rows) == ["e2h track_video, prefetch 0", "e2h track_video, prefetch 2"]
+    assert all(r["fps"] > 0 for r in rows)
