@@ -110,8 +110,14 @@ def centroid3(acc: torch.Tensor, xi: torch.Tensor, yi: torch.Tensor) -> torch.Te
 def greedy_min_distance(xy: torch.Tensor, score: torch.Tensor, alive: torch.Tensor,
                         min_distance: float) -> torch.Tensor:
     """Keep candidates greedily by decreasing score, dropping any closer than
-    ``min_distance`` to a kept one. Batched over B; loops over the (small)
-    candidate axis C.
+    ``min_distance`` to a kept one. Batched over B.
+
+    The greedy result is the fixed point of ``keep = alive & ~(some
+    better-scored kept candidate is close)``; iterating that map from
+    ``keep = alive`` settles the i-th best candidate after at most i
+    rounds, and in practice (suppression chains are short) after two or
+    three, each a few whole-batch operations and one host synchronisation,
+    instead of a loop over the candidates.
 
     Returns a (B, C) bool mask of kept candidates.
     """
@@ -123,14 +129,18 @@ def greedy_min_distance(xy: torch.Tensor, score: torch.Tensor, alive: torch.Tens
     p = torch.gather(xy.detach(), 1, order[..., None].expand(-1, -1, 2))
     al = torch.gather(alive, 1, order)
     d2 = ((p[:, :, None, :] - p[:, None, :, :]) ** 2).sum(-1)
-    close = d2 < float(min_distance) ** 2
-    later = torch.ones(c, c, dtype=torch.bool, device=xy.device).triu(1)
-    close = close & later
-    keep = torch.zeros_like(al)
-    for i in range(c):
-        ki = al[:, i]
-        keep[:, i] = ki
-        al = al & ~(ki[:, None] & close[:, i, :])
+    # close[b, i, j]: candidate i ranks before j and is within min_distance of it
+    close = (d2 < float(min_distance) ** 2) & torch.ones(c, c, dtype=torch.bool, device=xy.device).triu(1)
+    close = close & al[:, :, None]
+    if not bool(close.any()):
+        keep = al
+    else:
+        keep = al
+        for _ in range(c):
+            new = al & ~(close & keep[:, :, None]).any(1)
+            if torch.equal(new, keep):
+                break
+            keep = new
     out = torch.zeros_like(keep)
     out.scatter_(1, order, keep)
     return out

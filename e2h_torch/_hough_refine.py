@@ -26,6 +26,9 @@ def area_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
         return x
     h, w = x.shape[-2:]
     x = x[..., : h - h % factor, : w - w % factor]
+    if (factor == 2 or factor in _ODD_OPENCV_FACTORS) and x.dtype == torch.uint8 and x.device.type == "cpu" \
+            and x.numel() > 0:
+        return _area_downsample_opencv(x, factor)
     n = factor * factor
     if x.dtype == torch.uint8:
         acc_dtype = torch.int16 if 255 * n + n // 2 <= torch.iinfo(torch.int16).max else torch.int32
@@ -45,6 +48,33 @@ def area_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
     else:
         acc.div_(n, rounding_mode="floor")
     return acc.to(torch.uint8)
+
+
+#: Odd factors for which ``cv2.resize(INTER_AREA)`` gives the rounded mean exactly (see below).
+_ODD_OPENCV_FACTORS = (3, 5, 7)
+
+
+def _area_downsample_opencv(x: torch.Tensor, f: int) -> torch.Tensor:
+    """:func:`area_downsample` of uint8 CPU (..., H, W), H and W multiples of ``f``: ``cv2.resize(INTER_AREA)``.
+
+    For an integer factor OpenCV sums each f x f block; for f = 2 it rounds
+    in integers, ``(a + b + c + d + 2) >> 2``, for other factors it scales
+    the sum by 1 / f^2 in float and rounds to nearest. With f^2 odd the mean
+    is never a tie (k + 1/2 would need an odd multiple of f^2 to be even),
+    and its fraction is at least 1 / (2 f^2) away from 1/2, far above the
+    float rounding: both give the torch path's round-half-up mean (tested).
+    Several times faster on CPU than the strided int16 sums, which are not
+    vectorised.
+    """
+    import cv2  # local import: the torch path must not need OpenCV
+
+    h, w = x.shape[-2:]
+    planes = x.reshape(-1, h, w)
+    out = torch.empty(planes.shape[0], h // f, w // f, dtype=torch.uint8)
+    src, dst = planes.numpy(), out.numpy()
+    for i in range(src.shape[0]):
+        cv2.resize(src[i], (w // f, h // f), dst=dst[i], interpolation=cv2.INTER_AREA)
+    return out.view(*x.shape[:-2], h // f, w // f)
 
 
 def to_full_resolution(circles: torch.Tensor, factor: int) -> torch.Tensor:

@@ -8,15 +8,17 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
-from typing import List, NamedTuple, Tuple
+from typing import List, NamedTuple, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
 
 #: Number of vote samples (edge points x radii) scattered per chunk; bounds the
-#: temporary memory of the voting loop (about 40 bytes per sample) and keeps
-#: it in cache.
-VOTE_CHUNK = 1 << 15
+#: temporary memory of the voting loop (about 40 bytes per sample: 5 MB). At
+#: 720p, batch 8, r 15-35, 1 << 17 took 11.3 ms/frame against 13.6 for 1 << 15
+#: (fewer operations; full resolution, ``e2h-torch bench --stages hough``) and
+#: the same at ``downsample`` 2 and 3.
+VOTE_CHUNK = 1 << 17
 #: Downsampling factor of the vote accumulator for bands with
 #: ``r_lo >= ACC_FACTOR_MIN_RADIUS`` (see :func:`accumulator_factor`).
 ACC_FACTOR = 2
@@ -99,9 +101,10 @@ def edge_points(
                      unit=unit, subpixel=subpixel)
 
 
-def points_at(mag: torch.Tensor, gxf: torch.Tensor, gyf: torch.Tensor, store: torch.Tensor, row_stride: int,
-              batch: torch.Tensor, flat: torch.Tensor, xi: torch.Tensor, yi: torch.Tensor, h: int, w: int,
-              *, unit: float = 1.0, subpixel: bool = True) -> EdgePoints:
+def points_at(mag: Optional[torch.Tensor], gxf: torch.Tensor, gyf: torch.Tensor, store: torch.Tensor,
+              row_stride: int, batch: torch.Tensor, flat: torch.Tensor, xi: torch.Tensor, yi: torch.Tensor, h: int,
+              w: int, *, unit: float = 1.0, subpixel: bool = True, grad_scale: float = 1.0,
+              dtype: Optional[torch.dtype] = None) -> EdgePoints:
     """:func:`edge_points` of given edge pixels, from flattened gradient storage.
 
     ``mag``, ``gxf``, ``gyf`` are 1-D; edge pixel ``i`` (image ``batch[i]``,
@@ -109,15 +112,27 @@ def points_at(mag: torch.Tensor, gxf: torch.Tensor, gyf: torch.Tensor, store: to
     ``flat[i]``) is at ``store[i]`` in them, its neighbours along x at
     ``store[i] -+ 1`` and along y at ``store[i] -+ row_stride`` (a dense map:
     ``store = flat``, ``row_stride = w``; tiles with a halo work as well).
+    The gradients are ``grad_scale`` times the stored values (which may be
+    integers, e.g. fixed-point int16), in ``dtype`` (default ``gxf``'s).
+    ``mag`` None: the weights use the gradient's norm (the magnitude of an
+    edge pixel before NMS masking).
     """
-    ax = gxf.index_select(0, store)
-    ay = gyf.index_select(0, store)
+    dtype = dtype or gxf.dtype
+
+    def take(t: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
+        v = t.index_select(0, i)
+        if v.dtype != dtype:
+            v = v.to(dtype)
+        return v.mul_(grad_scale) if grad_scale != 1.0 else v
+
+    ax = take(gxf, store)
+    ay = take(gyf, store)
     norm = _safe_norm(ax, ay)
     nx = ax / norm
     ny = ay / norm
     horiz = ax.abs() >= ay.abs()
-    xf = xi.to(gxf.dtype)
-    yf = yi.to(gxf.dtype)
+    xf = xi.to(dtype)
+    yf = yi.to(dtype)
     if subpixel and store.numel() > 0:
         # neighbours along x (horizontal case) or y; none across the border
         pos = torch.where(horiz, xi, yi)
@@ -127,10 +142,10 @@ def points_at(mag: torch.Tensor, gxf: torch.Tensor, gyf: torch.Tensor, store: to
         step = step * inside
         lo = store - step
         hi = store + step
-        floor = torch.finfo(gxf.dtype).tiny ** 0.25
-        lm = torch.log(_safe_norm(gxf.index_select(0, lo), gyf.index_select(0, lo)).clamp_min(floor))
+        floor = torch.finfo(dtype).tiny ** 0.25
+        lm = torch.log(_safe_norm(take(gxf, lo), take(gyf, lo)).clamp_min(floor))
         l0 = torch.log(norm.clamp_min(floor))
-        lp = torch.log(_safe_norm(gxf.index_select(0, hi), gyf.index_select(0, hi)).clamp_min(floor))
+        lp = torch.log(_safe_norm(take(gxf, hi), take(gyf, hi)).clamp_min(floor))
         den = lm - 2.0 * l0 + lp
         ok = inside & (den < -1e-6)
         den_safe = torch.where(ok, den, torch.full_like(den, -1.0))
@@ -142,7 +157,8 @@ def points_at(mag: torch.Tensor, gxf: torch.Tensor, gyf: torch.Tensor, store: to
         off = torch.zeros_like(xf)
         xs, ys = xf, yf
     length = 1.0 / torch.maximum(nx.abs(), ny.abs()).clamp_min(0.5)
-    weight = mag.index_select(0, store) * length / unit
+    strength = norm if mag is None else mag.index_select(0, store)
+    weight = strength * length / unit
     return EdgePoints(batch, flat, xs, ys, nx, ny, weight, off)
 
 
@@ -179,7 +195,7 @@ def vote_centres(
     signs: Tuple[float, ...],
     *,
     factor: int = 1,
-    chunk: int = VOTE_CHUNK,
+    chunk: Optional[int] = None,
 ) -> torch.Tensor:
     """Accumulate bilinear centre votes; returns a (B, ceil(H / f), ceil(W / f))
     accumulator, ``f = factor`` (see :func:`accumulator_factor`).
@@ -220,7 +236,7 @@ def vote_centres(
     grad = torch.is_grad_enabled() and (pts.x.requires_grad or pts.y.requires_grad or pts.nx.requires_grad
                                         or pts.ny.requires_grad or pts.weight.requires_grad)
     ns = sr.shape[0]
-    per = max(1, chunk // ns)
+    per = max(1, (VOTE_CHUNK if chunk is None else chunk) // ns)
     if grad:
         return _vote_autograd(pts, ux, uy, sr, wr, batch_size, hp, wp, pad, ha, wa, clamp, per)
     return _vote_fast(pts, ux, uy, sr, wr, batch_size, hp, wp, pad, ha, wa, clamp, per)

@@ -243,22 +243,31 @@ def hough_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
     # The same edge thresholds as cv2.HoughCircles(param1=100): Canny(50, 100) on 0..255.
     lo, hi = 50 / 2040, 100 / 2040
 
-    def ours():
-        with torch.inference_mode():
-            return hough_circles(g8, (15, 35), max_circles=8, low_threshold=lo, high_threshold=hi)
+    def ours(downsample: int, backend: str = "auto") -> Callable[[], object]:
+        def call():
+            with torch.inference_mode():
+                return hough_circles(g8, (15, 35), max_circles=8, low_threshold=lo, high_threshold=hi,
+                                     downsample=downsample, backend=backend)
+        return call
 
-    def ours_coarse_to_fine():
-        with torch.inference_mode():
-            return hough_circles(g8, (15, 35), max_circles=8, low_threshold=lo, high_threshold=hi, downsample=2)
-
-    cases = [Case("hough", "e2h hough_circles r 15-35", True, b, ours),
-             Case("hough", "e2h hough_circles downsample=2", True, b, ours_coarse_to_fine)]
-    # OpenCV / scikit-image peers run on the CPU whatever --device is
+    cases = [Case("hough", "e2h hough_circles r 15-35", True, b, ours(1)),
+             Case("hough", "e2h hough_circles downsample=2", True, b, ours(2)),
+             Case("hough", "e2h hough_circles downsample=3", True, b, ours(3))]
+    if device.type == "cpu":  # what the OpenCV edge kernels of backend="auto" bring
+        cases.append(Case("hough", "e2h downsample=2 backend=torch", True, b, ours(2, "torch")))
+    # OpenCV / scikit-image peers run on the CPU whatever --device is. HoughCircles does not smooth (its
+    # Canny has no blur), this project smooths with sigma = 1: "cv2 blur+GRADIENT" is the pipeline from the
+    # same raw grey input (GaussianBlur sigma 1, then HoughCircles), "cv2 GRADIENT" times HoughCircles alone
+    # on the pre-blurred frames.
     blurred = [cv2.GaussianBlur(g, (0, 0), 1.0) for g in grey]
+
+    def gradient(g: np.ndarray) -> object:
+        return cv2.HoughCircles(g, cv2.HOUGH_GRADIENT, 1, 15, param1=100, param2=15, minRadius=15, maxRadius=35)
+
     cases += [
-        Case("hough", "cv2.HoughCircles GRADIENT", False, b, lambda: [cv2.HoughCircles(
-            g, cv2.HOUGH_GRADIENT, 1, 15, param1=100, param2=15, minRadius=15, maxRadius=35) for g in blurred]),
-        Case("hough", "cv2.HoughCircles GRADIENT_ALT", False, b, lambda: [cv2.HoughCircles(
+        Case("hough", "cv2 blur+GRADIENT", False, b, lambda: [gradient(cv2.GaussianBlur(g, (0, 0), 1.0)) for g in grey]),
+        Case("hough", "cv2 GRADIENT (pre-blurred)", False, b, lambda: [gradient(g) for g in blurred]),
+        Case("hough", "cv2 GRADIENT_ALT (pre-blurred)", False, b, lambda: [cv2.HoughCircles(
             g, cv2.HOUGH_GRADIENT_ALT, 1.5, 15, param1=300, param2=0.8, minRadius=15, maxRadius=35)
             for g in blurred]),
     ]
@@ -401,13 +410,12 @@ MEMORY_SNIPPETS = {
     "e2h hybrid_median_blur k=5 uint8": "from e2h_torch import hybrid_median_blur as f; x = X8; run = lambda: f(x, 5)",
     "e2h hybrid_median_blur k=5 float32": "from e2h_torch import hybrid_median_blur as f; x = X8.float() / 255; run = lambda: f(x, 5)",
     "cv2.medianBlur 5 uint8": "import cv2; fr = X8.permute(0, 2, 3, 1).contiguous().numpy(); run = lambda: [cv2.medianBlur(a, 5) for a in fr]",
-    "e2h hough_circles r 15-35": ("from e2h_torch import hough_circles; from e2h_torch.colour import rgb_to_grey; "
-                                  "x = (rgb_to_grey(X8) * 255).round().to(torch.uint8); "
-                                  "run = lambda: hough_circles(x, (15, 35), low_threshold=50 / 2040, high_threshold=100 / 2040)"),
-    "e2h hough_circles downsample=2": ("from e2h_torch import hough_circles; from e2h_torch.colour import rgb_to_grey; "
-                                       "x = (rgb_to_grey(X8) * 255).round().to(torch.uint8); "
-                                       "run = lambda: hough_circles(x, (15, 35), low_threshold=50 / 2040, "
-                                       "high_threshold=100 / 2040, downsample=2)"),
+    **{name: ("from e2h_torch import hough_circles; from e2h_torch.colour import rgb_to_grey; "
+              "x = (rgb_to_grey(X8) * 255).round().to(torch.uint8); "
+              f"run = lambda: hough_circles(x, (15, 35), low_threshold=50 / 2040, high_threshold=100 / 2040, "
+              f"downsample={f})")
+       for name, f in (("e2h hough_circles r 15-35", 1), ("e2h hough_circles downsample=2", 2),
+                       ("e2h hough_circles downsample=3", 3))},
     "e2h FiducialDetector": ("from e2h_torch.fiducial import FiducialDetector; det = FiducialDetector().eval(); x = X8; "
                              "run = lambda: det(x)"),
 }
@@ -525,12 +533,12 @@ def run(args: argparse.Namespace, error: Callable[[str], None]) -> int:
                 continue
             peers = [c for c in rows if not c.ours]
             print(f"\n## {s}, batch {b}, 720x1280")
-            header = f"{'case':40s} {'ms/frame':>9s} {'fps':>8s}" + "".join(f" {'vs ' + c.name[:22]:>26s}" for c in peers)
+            header = f"{'case':40s} {'ms/frame':>9s} {'fps':>8s}" + "".join(f" {'vs ' + c.name[:27]:>31s}" for c in peers)
             print(header)
             for c in rows:
                 line = f"{c.name:40s} {c.ms_per_frame:9.2f} {1e3 / c.ms_per_frame:8.1f}"
                 if c.ours:
-                    line += "".join(f" {c.ms_per_frame / pc.ms_per_frame:25.3f}x" for pc in peers)
+                    line += "".join(f" {c.ms_per_frame / pc.ms_per_frame:30.3f}x" for pc in peers)
                 if "syncs_per_call" in c.extra:
                     line += f"   host syncs {c.extra['syncs_per_call']}/call"
                 if "device_peak_mb" in c.extra:

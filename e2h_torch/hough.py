@@ -113,8 +113,9 @@ import torch
 from torch import nn
 
 from ._checks import FLOAT_DTYPES, IMAGE_DTYPES, check_choice, check_image, check_number, check_same_device, check_tensor
+from ._edges_opencv import _MAX_THRESHOLD, _Q_UNIT_RANGE, applicable, gradient_scale, opencv_edge_points
 from ._flat_tiles import tiled_edge_points
-from .edges import _check_finite
+from .edges import _check_finite, _gaussian_taps
 from ._hough_refine import area_downsample, crop_size, crops, refine_in_crops, to_full_resolution
 from ._hough_peaks import accumulator_peaks, centroid3, greedy_min_distance
 from ._hough_radius import circle_support, fit_circle, gather_windows, radial_histogram_radius
@@ -125,6 +126,7 @@ __all__ = ["HoughResult", "hough_circles", "hough_circles_from_gradients", "Circ
 
 POLARITIES = ("both", "bright", "dark")
 REFINES = ("fit", "centroid")
+BACKENDS = ("auto", "torch", "opencv")
 #: hough_circles computes edge features on sub-batches of at most this many
 #: pixels (at least one image), bounding their temporary memory.
 EDGE_CHUNK_PIXELS = 1 << 22
@@ -282,6 +284,7 @@ def hough_circles(
     candidate_fraction: float = 0.5,
     skip_flat: bool = False,
     downsample: int = 1,
+    backend: str = "auto",
 ) -> HoughResult:
     """Find circles in a batch of images.
 
@@ -324,6 +327,18 @@ def hough_circles(
             a few pixels or below about 4 px of radius at the coarse scale are
             not separated. ``r_min / downsample`` must be >= 4; absolute
             thresholds only.
+        backend: how the (dense) edge points are computed. ``"torch"``: the
+            torch ops of :func:`~e2h_torch.edges.edge_features`, on any
+            device, differentiable. ``"opencv"``: the same edges by OpenCV's
+            kernels (``cv2.sepFilter2D``, ``cv2.Sobel``, ``cv2.Canny``) on the
+            Sobel sums rounded to int16 (1/32 of a grey level for images in
+            [0, 1]; the edge masks differ only where a comparison falls
+            within that rounding, about 0.1 % of the edge pixels): several
+            times faster; CPU tensors, no autograd, absolute thresholds up to
+            about 0.5 (in [0, 1] units) only. ``"auto"`` (default): ``"opencv"``
+            where it applies (CPU, no autograd recording, absolute thresholds
+            in range, uint8 or float32 input), else ``"torch"``. The fine
+            stage of ``downsample > 1`` always uses the torch ops.
 
     Returns:
         :class:`HoughResult`; float32 for uint8 input, else the input's float
@@ -350,13 +365,14 @@ def hough_circles(
         if relative:
             raise ValueError("downsample > 1 needs absolute thresholds (relative=False): the crops of the fine "
                              "stage have other maxima than the whole image")
+    backend = _resolve_backend(input, backend, relative, float(low_threshold), float(high_threshold))
     if input.shape[0] == 0:
         dtype = input.dtype if input.dtype in (torch.float32, torch.float64) else torch.float32
         return _empty(0, int(max_circles), dtype, input.device)
     grey = None if downsample > 1 else _grey(input)
     md = r_min if min_distance is None else float(min_distance)
     args = (int(max_circles), float(threshold), polarity, float(low_threshold), float(high_threshold), float(sigma),
-            relative, refine, float(radius_step), float(candidate_fraction), skip_flat)
+            relative, refine, float(radius_step), float(candidate_fraction), skip_flat, backend)
     if downsample == 1:
         return _hough_grey(grey, r_min, r_max, md, *args)
     return _coarse_to_fine(input, downsample, r_min, r_max, md, *args)
@@ -365,7 +381,7 @@ def hough_circles(
 def _hough_grey(grey: torch.Tensor, r_min: float, r_max: float, min_distance: float, max_circles: int,
                 threshold: float, polarity: str, low_threshold: float, high_threshold: float, sigma: float,
                 relative: bool, refine: str, radius_step: float, candidate_fraction: float,
-                skip_flat: bool) -> HoughResult:
+                skip_flat: bool, backend: str = "torch") -> HoughResult:
     """:func:`hough_circles` at one resolution on (B >= 1, 1, H, W) float ``grey`` (unchecked)."""
     unit = unit_edge_strength(float(sigma))
     b, _, h, w = grey.shape
@@ -379,6 +395,12 @@ def _hough_grey(grey: torch.Tensor, r_min: float, r_max: float, min_distance: fl
         if skip_flat and not relative:
             _check_finite(part)  # the dense path checks inside edge_features
             pts = tiled_edge_points(part, float(low_threshold), float(high_threshold), float(sigma), unit)
+        if pts is None and backend == "opencv":
+            _check_finite(part)
+            q = gradient_scale(part)
+            if applicable(low_threshold, high_threshold, q):
+                pts = opencv_edge_points(part.float(), low_threshold, high_threshold,
+                                         _gaussian_taps(sigma) if sigma > 0 else None, unit, q)
         if pts is not None:
             parts.append(_Prepared(pts))
         else:
@@ -394,6 +416,27 @@ def _hough_grey(grey: torch.Tensor, r_min: float, r_max: float, min_distance: fl
                    radius_step, candidate_fraction, sigma)
 
 
+def _resolve_backend(input: torch.Tensor, backend: object, relative: bool, low: float, high: float) -> str:
+    """The edge backend of :func:`hough_circles`: ``"torch"`` or ``"opencv"`` (checked)."""
+    check_choice(backend, "backend", BACKENDS)
+    records = torch.is_grad_enabled() and input.requires_grad
+    usable = (input.device.type == "cpu" and not records and not relative
+              and input.dtype in (torch.uint8, torch.float32) and applicable(low, high, _Q_UNIT_RANGE))
+    if backend == "opencv" and not usable:
+        if input.device.type != "cpu":
+            why = f"CPU tensors, got input on {input.device}"
+        elif records:
+            why = "no autograd (it is not differentiable), but input requires grad"
+        elif relative:
+            why = "absolute thresholds (relative=False)"
+        elif input.dtype not in (torch.uint8, torch.float32):
+            why = f"uint8 or float32 input, got {str(input.dtype).replace('torch.', '')}"
+        else:
+            why = f"thresholds up to {_MAX_THRESHOLD / (8 * _Q_UNIT_RANGE):.3g}, got {max(low, high)}"
+        raise ValueError(f"backend='opencv' needs {why}; use backend='torch' or 'auto'")
+    return "opencv" if backend == "opencv" or (backend == "auto" and usable) else "torch"
+
+
 def _grey(input: torch.Tensor) -> torch.Tensor:
     """(B, 1, H, W) float grey of a grey or RGB, uint8 or float image (16-bit floats as float32)."""
     from .colour import rgb_to_grey
@@ -405,14 +448,14 @@ def _grey(input: torch.Tensor) -> torch.Tensor:
 def _coarse_to_fine(input: torch.Tensor, f: int, r_min: float, r_max: float, min_distance: float, max_circles: int,
                     threshold: float, polarity: str, low_threshold: float, high_threshold: float, sigma: float,
                     relative: bool, refine: str, radius_step: float, candidate_fraction: float,
-                    skip_flat: bool) -> HoughResult:
+                    skip_flat: bool, backend: str) -> HoughResult:
     """``hough_circles(..., downsample=f)``: detect on the area-averaged image, locate in full-resolution crops.
 
     The input is downsampled (uint8 as uint8) and cropped before the grey
     conversion: only the small image and the crops become float."""
     coarse = _hough_grey(_grey(area_downsample(input, f)), r_min / f, r_max / f, min_distance / f, max_circles, threshold,
                          polarity, low_threshold, high_threshold, sigma, relative, refine, radius_step,
-                         candidate_fraction, skip_flat)
+                         candidate_fraction, skip_flat, backend)
     b, k = coarse.valid.shape
     valid = coarse.valid
     circles = to_full_resolution(coarse.circles, f).reshape(b * k, 3)
@@ -449,7 +492,8 @@ class CircleHough(nn.Module):
         super().__init__()
         self.radius_range = tuple(_check_radius_range(radius_range))
         allowed = {"max_circles", "min_distance", "threshold", "polarity", "low_threshold", "high_threshold",
-                   "sigma", "relative", "refine", "radius_step", "candidate_fraction", "skip_flat", "downsample"}
+                   "sigma", "relative", "refine", "radius_step", "candidate_fraction", "skip_flat", "downsample",
+                   "backend"}
         unknown = set(options) - allowed
         if unknown:
             raise TypeError(f"CircleHough got unexpected option(s): {', '.join(sorted(unknown))}")

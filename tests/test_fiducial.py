@@ -150,14 +150,21 @@ def test_segmenter_bad_parameters():
         ColourSegmenter(red={"threshold": 0.2, "softness": 0.0})
 
 
-@pytest.mark.parametrize("factor", [2, 3])
-def test_area_downsample_uint8_is_the_rounded_mean(factor):
+@pytest.mark.parametrize("factor", [2, 3, 4, 5])
+@pytest.mark.parametrize("shape,layout", [((2, 3, 13, 17), "contiguous"), ((1, 3, 70, 131), "channels_last"),
+                                          ((3, 1, 64, 96), "contiguous")])
+def test_area_downsample_uint8_is_the_rounded_mean(factor, shape, layout):
+    # factors 2, 3, 5 on CPU run cv2.resize(INTER_AREA), 4 the torch sums: all against the loop
     from e2h_torch._hough_refine import area_downsample as _area_downsample
 
-    x = torch.randint(0, 256, (2, 3, 13, 17), dtype=torch.uint8, generator=torch.Generator().manual_seed(factor))
+    x = torch.randint(0, 256, shape, dtype=torch.uint8, generator=torch.Generator().manual_seed(factor))
+    if layout == "channels_last":
+        x = x.contiguous(memory_format=torch.channels_last)
+    before = x.clone()
     out = _area_downsample(x, factor)
-    h, w = 13 // factor, 17 // factor
-    ref = torch.zeros(2, 3, h, w, dtype=torch.int64)
+    assert torch.equal(x, before)
+    h, w = shape[2] // factor, shape[3] // factor
+    ref = torch.zeros(shape[0], shape[1], h, w, dtype=torch.int64)
     for i in range(h):
         for j in range(w):
             block = x[:, :, i * factor : (i + 1) * factor, j * factor : (j + 1) * factor].long()

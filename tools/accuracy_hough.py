@@ -105,13 +105,18 @@ def make_image(rng: np.random.Generator, condition: str, size: int = 160) -> Tup
 # --------------------------------------------------------------------------- methods
 
 
+#: ``hough_circles(backend=...)`` of this project's methods (``--backend``).
+BACKEND = "auto"
+
+
 def ours(img: np.ndarray, lo: float, hi: float, downsample: int = 1) -> Optional[Tuple[float, float, float]]:
     import torch
 
     from e2h_torch.hough import hough_circles
 
-    f = downsample if lo / downsample >= 4.0 else 1  # the coarse-to-fine mode needs r_min / f >= 4
-    res = hough_circles(torch.from_numpy(img)[None, None], (lo, hi), max_circles=1, threshold=0.1, downsample=f)
+    f = max(1, min(downsample, int(lo // 4)))  # the coarse-to-fine mode needs r_min / f >= 4
+    res = hough_circles(torch.from_numpy(img)[None, None], (lo, hi), max_circles=1, threshold=0.1, downsample=f,
+                        backend=BACKEND)
     if not bool(res.valid[0, 0]):
         return None
     return tuple(float(v) for v in res.circles[0, 0])  # type: ignore[return-value]
@@ -149,6 +154,7 @@ def skimage_hough(img: np.ndarray, lo: float, hi: float) -> Optional[Tuple[float
 METHODS: Dict[str, Callable] = {
     "e2h_torch": ours,
     "e2h_torch downsample=2": lambda i, lo, hi: ours(i, lo, hi, downsample=2),
+    "e2h_torch downsample=3": lambda i, lo, hi: ours(i, lo, hi, downsample=3),
     "cv2 HOUGH_GRADIENT": cv2_gradient,
     "cv2 HOUGH_GRADIENT_ALT": lambda i, lo, hi: cv2_gradient(i, lo, hi, alt=True),
     "skimage": skimage_hough,
@@ -305,8 +311,12 @@ def main(argv: Optional[List[str]] = None) -> None:
     p.add_argument("--threads", type=int, default=1,
                    help="threads for torch and OpenCV alike (default 1: on a shared, oversubscribed CPU "
                         "torch's OpenMP pool degrades badly with more)")
+    p.add_argument("--backend", choices=("auto", "torch", "opencv"), default="auto",
+                   help="edge backend of this project's hough_circles (default auto: OpenCV's kernels on CPU)")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
+    global BACKEND
+    BACKEND = a.backend
     if a.worker:
         _speed_worker(a.worker, a.repeat, a.threads)
         return

@@ -1,0 +1,101 @@
+"""Edge points with OpenCV's kernels: the CPU inference path of the circle Hough transform.
+
+The same edges as :func:`e2h_torch.edges.edge_features` (Gaussian blur of the
+replicate-padded image, 3x3 Sobel of the replicate-padded blurred image,
+non-maximum suppression along the gradient direction quantised to 45 degree
+sectors, strictly greater than the upper / left neighbour and not less than
+the lower / right one, two strict thresholds on the L2 magnitude, 8-connected
+hysteresis), computed by ``cv2.sepFilter2D`` (float32), ``cv2.Sobel`` into
+int16 and ``cv2.Canny`` on those gradients, image by image; the edge points
+then come from the same sub-pixel localisation
+(:func:`~e2h_torch._hough_vote.points_at`) as the torch path's.
+
+The one difference is in the edge mask: ``cv2.Canny`` takes int16
+gradients, the float Sobel sums rounded to ``1 / q`` with ``q = 8000`` for
+images in [0, 1] (1/32 of a grey level; for a wider range q shrinks so that
+the largest possible sum fits). The mask differs from the torch path's only
+at pixels where a comparison of NMS, threshold or sector boundary falls
+within that rounding (44 of 44 539 edge pixels on the benchmark frames at
+half resolution). The points' positions, directions and weights come from
+the float gradients, equal to the torch path's up to float rounding. Not
+differentiable (NumPy arrays); CPU tensors only.
+"""
+from __future__ import annotations
+
+from typing import List, Optional
+
+import numpy as np
+import torch
+
+from ._hough_vote import EdgePoints, points_at
+
+#: Fixed-point scale of the int16 gradients for images within [0, 1]: a Sobel
+#: sum is at most 4 x the image range, 4 * 8000 = 32 000 < 32 767.
+_Q_UNIT_RANGE = 8000.0
+_INT16_SUM = 32000.0
+#: cv2.Canny clips its L2 thresholds at 32 767 (in the int16 units).
+_MAX_THRESHOLD = 32767.0
+
+
+def gradient_scale(grey: torch.Tensor) -> float:
+    """The fixed-point scale q of the int16 Sobel sums of ``grey`` (float): 8000 for a range within [0, 1]."""
+    lo, hi = torch.aminmax(grey)
+    span = max(float(hi) - float(lo), 1.0)
+    return min(_Q_UNIT_RANGE, _INT16_SUM / (4.0 * span))
+
+
+def applicable(low: float, high: float, q: float) -> bool:
+    """Whether cv2.Canny can take the thresholds (as Sobel sums of a float image, scale 1/8) at scale ``q``."""
+    return 8.0 * max(low, high) * q <= _MAX_THRESHOLD
+
+
+def opencv_edge_points(grey: torch.Tensor, low: float, high: float, taps: Optional[List[float]], unit: float,
+                       q: float) -> EdgePoints:
+    """Sparse edge points of (B, 1, H, W) float32 CPU ``grey`` (finite; B >= 1).
+
+    Args:
+        grey: the images, intensities on the scale of the thresholds.
+        low, high: hysteresis thresholds on the gradient magnitude (intensity
+            per pixel); ``applicable(low, high, q)`` must hold.
+        taps: the 1-D Gaussian kernel (None: no smoothing).
+        unit: the unit edge strength (weights are divided by it).
+        q: the fixed-point scale (:func:`gradient_scale`).
+
+    Returns:
+        :class:`~e2h_torch._hough_vote.EdgePoints` sorted by flat pixel
+        index, float32.
+    """
+    import cv2  # local import: the torch path must not need OpenCV
+
+    b, _, h, w = grey.shape
+    g = grey.detach().reshape(b, h, w).contiguous().numpy()
+    sx = np.empty((b, h, w), np.float32)  # Sobel sums (8 x the derivative), float
+    sy = np.empty((b, h, w), np.float32)
+    k = None if taps is None else np.asarray(taps, np.float32)
+    # thresholds in int16 units: the magnitude is the Sobel sum / 8
+    lo_c, hi_c = 8.0 * low * q, 8.0 * high * q
+    found: List[np.ndarray] = []
+    owners: List[int] = []
+    for i in range(b):
+        src = g[i] if k is None else cv2.sepFilter2D(g[i], cv2.CV_32F, k, k, borderType=cv2.BORDER_REPLICATE)
+        cv2.Sobel(src, cv2.CV_32F, 1, 0, dst=sx[i], ksize=3, borderType=cv2.BORDER_REPLICATE)
+        cv2.Sobel(src, cv2.CV_32F, 0, 1, dst=sy[i], ksize=3, borderType=cv2.BORDER_REPLICATE)
+        # the fixed-point copies cv2.Canny needs: round(q * sum), saturated (never reached: see gradient_scale)
+        dx = cv2.multiply(sx[i], q, dtype=cv2.CV_16S)
+        dy = cv2.multiply(sy[i], q, dtype=cv2.CV_16S)
+        xy = cv2.findNonZero(cv2.Canny(dx, dy, lo_c, hi_c, L2gradient=True))  # (N, 1, 2) x, y; row-major
+        if xy is not None:
+            found.append(xy.reshape(-1, 2))
+            owners.append(i)
+    if found:
+        xy_t = torch.from_numpy(np.concatenate(found)).long()
+        counts = torch.tensor([len(f) for f in found])
+        batch = torch.repeat_interleave(torch.tensor(owners), counts)
+    else:
+        xy_t = torch.zeros(0, 2, dtype=torch.long)
+        batch = torch.zeros(0, dtype=torch.long)
+    xi, yi = xy_t[:, 0].contiguous(), xy_t[:, 1].contiguous()
+    flat = (batch * h + yi) * w + xi
+    # positions, directions and weights from the float gradients (as the torch path's, up to float rounding)
+    return points_at(None, torch.from_numpy(sx).view(-1), torch.from_numpy(sy).view(-1), flat, w, batch, flat, xi, yi,
+                     h, w, unit=unit, grad_scale=0.125)

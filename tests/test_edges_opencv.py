@@ -1,0 +1,157 @@
+"""hough_circles(backend="opencv"): OpenCV's kernels give the torch path's edges up to the int16 rounding."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from e2h_torch._edges_opencv import applicable, gradient_scale, opencv_edge_points
+from e2h_torch._hough_vote import edge_points, get_edge_features
+from e2h_torch.edges import _gaussian_taps
+from e2h_torch.hough import CircleHough, hough_circles, unit_edge_strength
+from e2h_torch.synthetic import disk_coverage, fiducial_frame, smooth_texture
+
+
+def scene(h=150, w=220, seed=0, dtype=torch.float32):
+    """(2, 1, H, W): disks (one bright, one dark, one crossing the border) on texture with noise."""
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for k in range(2):
+        img = 0.45 + 0.15 * smooth_texture(h, w, scale=6.0, generator=g)[0]
+        for cx, cy, r, v in ((60.3 + 7 * k, 70.8, 21.4, 0.9), (160.6, 60.2 + 5 * k, 15.7, 0.05),
+                             (205.0, 130.0, 18.0, 0.8)):
+            a = disk_coverage(h, w, cx, cy, r)
+            img = img * (1 - a) + v * a
+        img = img + 0.01 * torch.randn(h, w, generator=g, dtype=torch.float64)
+        out.append(img.clamp(0, 1))
+    return torch.stack(out)[:, None].to(dtype)
+
+
+def torch_points(x, low, high, sigma):
+    unit = unit_edge_strength(sigma)
+    mag, edges, gx, gy = get_edge_features(x, low, high, sigma, False, True)
+    return edge_points(mag, gx, gy, edges, unit=unit)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1.0, 1.6])
+def test_edge_points_match_the_torch_path(sigma):
+    x = scene()
+    low, high = 0.02, 0.05
+    ref = torch_points(x, low, high, sigma)
+    taps = _gaussian_taps(sigma) if sigma > 0 else None
+    got = opencv_edge_points(x, low, high, taps, unit_edge_strength(sigma), gradient_scale(x))
+    assert ref.flat.numel() > 1000
+    # the same pixels except where a comparison falls within the int16 rounding
+    common, ia, ib = _intersect(ref.flat, got.flat)
+    n_diff = ref.flat.numel() + got.flat.numel() - 2 * common.numel()
+    assert n_diff <= 0.005 * ref.flat.numel(), n_diff
+    assert torch.equal(ref.batch[ia], got.batch[ib])
+    # positions, directions and weights from the float gradients: equal up to float rounding
+    for name in ("x", "y", "nx", "ny", "offset"):
+        assert torch.allclose(getattr(ref, name)[ia], getattr(got, name)[ib], atol=2e-4, rtol=0), name
+    assert torch.allclose(ref.weight[ia], got.weight[ib], rtol=1e-4, atol=0)
+
+
+def _intersect(a, b):
+    """Common values of two sorted 1-D index tensors and their positions in each."""
+    pos = torch.searchsorted(b, a).clamp_max(b.numel() - 1)
+    hit = b[pos] == a
+    return a[hit], hit.nonzero().squeeze(1), pos[hit]
+
+
+def test_sorted_by_pixel_and_uint8_scale():
+    x8 = (scene() * 255).round().to(torch.uint8)
+    xf = x8.float() / 255
+    got = opencv_edge_points(xf, 0.02, 0.05, _gaussian_taps(1.0), 1.0, gradient_scale(xf))
+    assert bool((got.flat[1:] > got.flat[:-1]).all())
+    # uint8 input of hough_circles is scaled to [0, 1] first: the same circles either way
+    a = hough_circles(x8, (12, 25), backend="opencv")
+    b = hough_circles(xf, (12, 25), backend="opencv")
+    assert torch.equal(a.valid, b.valid) and torch.allclose(a.circles, b.circles, atol=1e-5)
+
+
+def test_wide_range_images_use_a_smaller_scale():
+    x = scene() * 300.0  # intensities up to 300: the int16 sums must not saturate
+    q = gradient_scale(x)
+    assert q < 8000 and 4 * 300 * q <= 32767
+    ref = torch_points(x, 6.0, 15.0, 1.0)
+    got = opencv_edge_points(x, 6.0, 15.0, _gaussian_taps(1.0), unit_edge_strength(1.0), q)
+    common, _, _ = _intersect(ref.flat, got.flat)
+    assert common.numel() >= 0.99 * ref.flat.numel()
+
+
+def test_same_circles_as_the_torch_backend():
+    x = scene()
+    kw = dict(max_circles=4, threshold=0.15, low_threshold=0.02, high_threshold=0.05)
+    for downsample in (1, 2):
+        a = hough_circles(x, (12, 25), backend="torch", downsample=downsample, **kw)
+        b = hough_circles(x, (12, 25), backend="opencv", downsample=downsample, **kw)
+        assert int(a.valid.sum()) >= 4 and torch.equal(a.valid, b.valid)
+        assert (a.circles - b.circles).abs().max() < 0.01
+        assert (a.score - b.score).abs().max() < 0.01
+
+
+def test_fiducial_frame_centres_agree():
+    f = fiducial_frame(red=(700.4, 330.7), blue=(560.2, 390.1), seed=3)[None]
+    grey = (0.299 * f[:, 0] + 0.587 * f[:, 1] + 0.114 * f[:, 2]).round().to(torch.uint8)[:, None]
+    kw = dict(max_circles=8, low_threshold=50 / 2040, high_threshold=100 / 2040)
+    a = hough_circles(grey, (15, 35), backend="torch", **kw)
+    b = hough_circles(grey, (15, 35), **kw)  # auto: OpenCV on CPU
+    assert torch.equal(a.valid, b.valid) and int(a.valid.sum()) >= 2
+    assert (a.circles - b.circles).abs().max() < 0.01
+
+
+def test_blank_and_constant_images():
+    for value in (0.0, 0.5, 1.0):
+        res = hough_circles(torch.full((2, 1, 40, 50), value), (5, 10), backend="opencv")
+        assert not res.valid.any()
+    pts = opencv_edge_points(torch.zeros(1, 1, 20, 30), 0.02, 0.05, _gaussian_taps(1.0), 1.0, 8000.0)
+    assert pts.flat.numel() == 0 and pts.x.dtype == torch.float32
+
+
+def test_auto_uses_torch_where_opencv_does_not_apply():
+    x = scene(80, 120, dtype=torch.float64)
+    kw = dict(max_circles=2, threshold=0.15, low_threshold=0.02, high_threshold=0.05)
+    # float64: the torch path (OpenCV would round to float32 and int16)
+    assert torch.equal(hough_circles(x, (12, 25), **kw).circles, hough_circles(x, (12, 25), backend="torch", **kw).circles)
+    # autograd records: the differentiable torch path
+    xg = x.clone().requires_grad_(True)
+    res = hough_circles(xg, (12, 25), **kw)
+    assert res.circles.requires_grad
+    # relative thresholds: torch
+    r1 = hough_circles(x.float(), (12, 25), relative=True, max_circles=2)
+    r2 = hough_circles(x.float(), (12, 25), relative=True, max_circles=2, backend="torch")
+    assert torch.equal(r1.circles, r2.circles)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(relative=True), "absolute thresholds"),
+    (dict(low_threshold=0.3, high_threshold=0.6), "thresholds up to"),
+    (dict(backend="cuda"), "backend"),
+])
+def test_opencv_backend_errors(kwargs, match):
+    kw = dict(backend="opencv")
+    kw.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        hough_circles(torch.rand(1, 1, 30, 30), (5, 10), **kw)
+
+
+def test_opencv_backend_rejects_autograd_and_float64():
+    with pytest.raises(ValueError, match="requires grad"):
+        hough_circles(torch.rand(1, 1, 30, 30, requires_grad=True), (5, 10), backend="opencv")
+    with pytest.raises(ValueError, match="float64"):
+        hough_circles(torch.rand(1, 1, 30, 30, dtype=torch.float64), (5, 10), backend="opencv")
+
+
+def test_module_takes_the_backend():
+    x = scene()
+    m = CircleHough((12, 25), backend="torch", max_circles=3)
+    assert "backend='torch'" in repr(m)
+    assert torch.equal(m(x).circles, hough_circles(x, (12, 25), backend="torch", max_circles=3).circles)
+
+
+def test_applicable_bounds():
+    assert applicable(0.1, 0.2, 8000.0)
+    assert not applicable(0.1, 0.6, 8000.0)
+    assert math.isclose(gradient_scale(torch.rand(1, 1, 9, 9)), 8000.0)
