@@ -18,63 +18,57 @@ def area_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
     """Area-average (B, C, H, W) by ``factor``; rows/columns beyond a multiple are dropped.
 
     Output pixel (i, j) is centred on input position (f j + (f - 1) / 2,
-    f i + (f - 1) / 2) (x, y). uint8 stays uint8 (the mean rounded half up,
-    summed in int16/int32: a quarter of the memory traffic of a float pool);
-    float uses ``avg_pool2d`` (differentiable).
+    f i + (f - 1) / 2) (x, y). uint8 stays uint8: the mean rounded half up,
+    ``floor((sum + f^2 // 2) / f^2)``, summed in int16/int32 (a quarter of the
+    memory traffic of a float pool); float is differentiable. The sums run
+    over rows first (``f`` row slices, contiguous), then over columns of the
+    ``f`` times smaller result; for uint8 on CPU with f = 2 it is
+    ``cv2.resize(INTER_AREA)``, which gives the same values (tested), several
+    times faster.
     """
     if factor == 1:
         return x
     h, w = x.shape[-2:]
     x = x[..., : h - h % factor, : w - w % factor]
-    if (factor == 2 or factor in _ODD_OPENCV_FACTORS) and x.dtype == torch.uint8 and x.device.type == "cpu" \
-            and x.numel() > 0:
-        return _area_downsample_opencv(x, factor)
+    if factor == 2 and x.dtype == torch.uint8 and x.device.type == "cpu" and x.numel() > 0:
+        return _area_halve_opencv(x)
     n = factor * factor
     if x.dtype == torch.uint8:
         acc_dtype = torch.int16 if 255 * n + n // 2 <= torch.iinfo(torch.int16).max else torch.int32
     else:
         acc_dtype = x.dtype
-    # a sum of strided views (faster than avg_pool2d on CPU, and differentiable)
-    acc = x[..., 0::factor, 0::factor].to(acc_dtype, copy=True)  # a new tensor: the input is never written
-    for i in range(factor):
-        for j in range(factor):
-            if i or j:
-                acc.add_(x[..., i::factor, j::factor])
+    rows = x[..., 0::factor, :].to(acc_dtype, copy=True)  # a new tensor: the input is never written
+    for i in range(1, factor):
+        rows.add_(x[..., i::factor, :])
+    acc = rows[..., 0::factor].clone()
+    for j in range(1, factor):
+        acc.add_(rows[..., j::factor])
     if x.dtype != torch.uint8:
         return acc * (1.0 / n)
     acc.add_(n // 2)
     if n & (n - 1) == 0:  # a power of two: a shift, several times faster than an integer division
-        acc.bitwise_right_shift_(n.bit_length() - 1)
-    else:
-        acc.div_(n, rounding_mode="floor")
-    return acc.to(torch.uint8)
+        return acc.bitwise_right_shift_(n.bit_length() - 1).to(torch.uint8)
+    # floor(v / n) as trunc((v + 0.5) / n) in float32, several times faster than an integer division:
+    # (v + 0.5) / n is at least 0.5 / n from an integer, far above the float rounding (< 1e-4 for v < 2^16)
+    return acc.to(torch.float32).add_(0.5).mul_(1.0 / n).to(torch.uint8)
 
 
-#: Odd factors for which ``cv2.resize(INTER_AREA)`` gives the rounded mean exactly (see below).
-_ODD_OPENCV_FACTORS = (3, 5, 7)
+def _area_halve_opencv(x: torch.Tensor) -> torch.Tensor:
+    """:func:`area_downsample` by 2 of uint8 CPU (..., H, W) with even H, W: ``cv2.resize(INTER_AREA)``.
 
-
-def _area_downsample_opencv(x: torch.Tensor, f: int) -> torch.Tensor:
-    """:func:`area_downsample` of uint8 CPU (..., H, W), H and W multiples of ``f``: ``cv2.resize(INTER_AREA)``.
-
-    For an integer factor OpenCV sums each f x f block; for f = 2 it rounds
-    in integers, ``(a + b + c + d + 2) >> 2``, for other factors it scales
-    the sum by 1 / f^2 in float and rounds to nearest. With f^2 odd the mean
-    is never a tie (k + 1/2 would need an odd multiple of f^2 to be even),
-    and its fraction is at least 1 / (2 f^2) away from 1/2, far above the
-    float rounding: both give the torch path's round-half-up mean (tested).
-    Several times faster on CPU than the strided int16 sums, which are not
-    vectorised.
+    For an exact factor of 2 OpenCV averages each 2 x 2 block in integers,
+    ``(a + b + c + d + 2) >> 2``: the rounded-half-up mean of the torch path
+    (tested), several times faster (its SIMD path).
     """
     import cv2  # local import: the torch path must not need OpenCV
 
     h, w = x.shape[-2:]
     planes = x.reshape(-1, h, w)
-    out = torch.empty(planes.shape[0], h // f, w // f, dtype=torch.uint8)
+    out = torch.empty(planes.shape[0], h // 2, w // 2, dtype=torch.uint8)
     src, dst = planes.numpy(), out.numpy()
     for i in range(src.shape[0]):
-        cv2.resize(src[i], (w // f, h // f), dst=dst[i], interpolation=cv2.INTER_AREA)
-    return out.view(*x.shape[:-2], h // f, w // f)
+        cv2.resize(src[i], (w // 2, h // 2), dst=dst[i], interpolation=cv2.INTER_AREA)
+    return out.view(*x.shape[:-2], h // 2, w // 2)
 
 
 def to_full_resolution(circles: torch.Tensor, factor: int) -> torch.Tensor:

@@ -150,11 +150,11 @@ def test_segmenter_bad_parameters():
         ColourSegmenter(red={"threshold": 0.2, "softness": 0.0})
 
 
-@pytest.mark.parametrize("factor", [2, 3, 4, 5])
+@pytest.mark.parametrize("factor", [2, 3, 4, 5, 7])
 @pytest.mark.parametrize("shape,layout", [((2, 3, 13, 17), "contiguous"), ((1, 3, 70, 131), "channels_last"),
                                           ((3, 1, 64, 96), "contiguous")])
 def test_area_downsample_uint8_is_the_rounded_mean(factor, shape, layout):
-    # factors 2, 3, 5 on CPU run cv2.resize(INTER_AREA), 4 the torch sums: all against the loop
+    # factor 2 on CPU runs cv2.resize(INTER_AREA), the others the torch sums: all against the loop
     from e2h_torch._hough_refine import area_downsample as _area_downsample
 
     x = torch.randint(0, 256, shape, dtype=torch.uint8, generator=torch.Generator().manual_seed(factor))
