@@ -27,7 +27,7 @@ from typing import List, Optional
 import numpy as np
 import torch
 
-from ._hough_vote import EdgePoints, points_at
+from ._hough_vote import EdgePoints, edge_points, get_edge_features, points_at
 
 #: Fixed-point scale of the int16 gradients for images within [0, 1]: a Sobel
 #: sum is at most 4 x the image range, 4 * 8000 = 32 000 < 32 767.
@@ -35,6 +35,43 @@ _Q_UNIT_RANGE = 8000.0
 _INT16_SUM = 32000.0
 #: cv2.Canny clips its L2 thresholds at 32 767 (in the int16 units).
 _MAX_THRESHOLD = 32767.0
+
+
+#: Edge backends of the circle Hough transform.
+BACKENDS = ("auto", "torch", "opencv")
+
+
+def usable(x: torch.Tensor, relative: bool, low: float, high: float) -> bool:
+    """Whether the OpenCV path applies to images ``x`` (of the dtype given to the transform)."""
+    records = torch.is_grad_enabled() and x.requires_grad
+    return (x.device.type == "cpu" and not records and not relative and x.dtype in (torch.uint8, torch.float32)
+            and applicable(low, high, _Q_UNIT_RANGE))
+
+
+def resolve(backend: str, x: torch.Tensor, relative: bool, low: float, high: float) -> str:
+    """``"auto"`` -> ``"opencv"`` where :func:`usable`, else ``"torch"``; other names unchanged."""
+    if backend == "auto":
+        return "opencv" if usable(x, relative, low, high) else "torch"
+    return backend
+
+
+def dense_edge_points(grey: torch.Tensor, low: float, high: float, sigma: float, relative: bool, unit: float,
+                      backend: str) -> EdgePoints:
+    """Edge points of (B, 1, H, W) float ``grey`` by the torch ops or (``backend="opencv"``) OpenCV's.
+
+    The OpenCV path falls back to the torch ops where the thresholds do
+    not fit its int16 gradients for this image's range. Non-finite input
+    raises ``ValueError`` on either path.
+    """
+    if backend == "opencv":
+        from .edges import _check_finite, _gaussian_taps
+
+        _check_finite(grey)
+        q = gradient_scale(grey)
+        if applicable(low, high, q):
+            return opencv_edge_points(grey.float(), low, high, _gaussian_taps(sigma) if sigma > 0 else None, unit, q)
+    mag, edges, gx, gy = get_edge_features(grey, low, high, sigma, relative, True)
+    return edge_points(mag, gx, gy, edges, unit=unit)
 
 
 def gradient_scale(grey: torch.Tensor) -> float:

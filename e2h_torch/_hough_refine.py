@@ -118,8 +118,8 @@ def crop_size(coarse_radii: torch.Tensor, margin: float, sigma: float) -> Tuple[
 
 
 def refine_in_crops(crop: torch.Tensor, origin: torch.Tensor, coarse: torch.Tensor, window: Tuple[float, float],
-                    margin: float, low: float, high: float, sigma: float,
-                    polarity: str) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                    margin: float, low: float, high: float, sigma: float, polarity: str,
+                    backend: str = "torch") -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Locate each coarse circle again in its full-resolution crop.
 
     No voting: the coarse circle is the start of the least-squares fit to the
@@ -136,6 +136,8 @@ def refine_in_crops(crop: torch.Tensor, origin: torch.Tensor, coarse: torch.Tens
             coarse centre and radius.
         low, high, sigma: the edge detector's thresholds and smoothing.
         polarity: as :func:`~e2h_torch.hough.hough_circles`.
+        backend: the edge backend, as ``hough_circles(backend=...)``
+            (``"auto"`` resolved here, on ``crop``).
 
     Returns:
         ``(circles (N, 3), score (N,), ok (N,))``: the fitted circle in image
@@ -143,11 +145,11 @@ def refine_in_crops(crop: torch.Tensor, origin: torch.Tensor, coarse: torch.Tens
         the coarse circle and a score of 0. Differentiable with respect to
         ``crop`` (and ``coarse`` where not accepted).
     """
-    from .edges import edge_features
-    from .hough import _SIGNS, _prepare, locate, unit_edge_strength
+    from ._edges_opencv import dense_edge_points, resolve
+    from .hough import _SIGNS, locate, unit_edge_strength
 
-    f = edge_features(crop, low, high, sigma)
-    pts = _prepare(f.magnitude, f.edges, f.gx, f.gy, unit_edge_strength(sigma)).pts
+    backend = resolve(backend, crop, False, low, high)
+    pts = dense_edge_points(crop, low, high, sigma, False, unit_edge_strength(sigma), backend)
     size = crop.shape[-1]
     local = (coarse[:, :2] - origin)[:, None]  # (N, 1, 2) the coarse centre in crop coordinates
     lo_r, hi_r = window

@@ -113,20 +113,19 @@ import torch
 from torch import nn
 
 from ._checks import FLOAT_DTYPES, IMAGE_DTYPES, check_choice, check_image, check_number, check_same_device, check_tensor
-from ._edges_opencv import _MAX_THRESHOLD, _Q_UNIT_RANGE, applicable, gradient_scale, opencv_edge_points
+from ._edges_opencv import _MAX_THRESHOLD, _Q_UNIT_RANGE, BACKENDS, dense_edge_points, resolve, usable
 from ._flat_tiles import tiled_edge_points
-from .edges import _check_finite, _gaussian_taps
+from .edges import _check_finite
 from ._hough_refine import area_downsample, crop_size, crops, refine_in_crops, to_full_resolution
 from ._hough_peaks import accumulator_peaks, centroid3, greedy_min_distance
 from ._hough_radius import circle_support, fit_circle, gather_windows, radial_histogram_radius
-from ._hough_vote import (EdgePoints, acc_to_image, accumulator_factor, edge_points, get_edge_features, radius_samples,
+from ._hough_vote import (EdgePoints, acc_to_image, accumulator_factor, edge_points, radius_samples,
                           unit_edge_strength, vote_centres)
 
 __all__ = ["HoughResult", "hough_circles", "hough_circles_from_gradients", "CircleHough", "radius_bands", "unit_edge_strength"]
 
 POLARITIES = ("both", "bright", "dark")
 REFINES = ("fit", "centroid")
-BACKENDS = ("auto", "torch", "opencv")
 #: hough_circles computes edge features on sub-batches of at most this many
 #: pixels (at least one image), bounding their temporary memory.
 EDGE_CHUNK_PIXELS = 1 << 22
@@ -338,7 +337,7 @@ def hough_circles(
             about 0.5 (in [0, 1] units) only. ``"auto"`` (default): ``"opencv"``
             where it applies (CPU, no autograd recording, absolute thresholds
             in range, uint8 or float32 input), else ``"torch"``. The fine
-            stage of ``downsample > 1`` always uses the torch ops.
+            stage of ``downsample > 1`` uses the same backend.
 
     Returns:
         :class:`HoughResult`; float32 for uint8 input, else the input's float
@@ -395,19 +394,10 @@ def _hough_grey(grey: torch.Tensor, r_min: float, r_max: float, min_distance: fl
         if skip_flat and not relative:
             _check_finite(part)  # the dense path checks inside edge_features
             pts = tiled_edge_points(part, float(low_threshold), float(high_threshold), float(sigma), unit)
-        if pts is None and backend == "opencv":
-            _check_finite(part)
-            q = gradient_scale(part)
-            if applicable(low_threshold, high_threshold, q):
-                pts = opencv_edge_points(part.float(), low_threshold, high_threshold,
-                                         _gaussian_taps(sigma) if sigma > 0 else None, unit, q)
-        if pts is not None:
-            parts.append(_Prepared(pts))
-        else:
-            mag, edges, gx, gy = get_edge_features(part, float(low_threshold), float(high_threshold),
-                                                   float(sigma), relative, True)
-            parts.append(_prepare(mag, edges, gx, gy, unit))
-            del mag, edges, gx, gy
+        if pts is None:
+            pts = dense_edge_points(part, float(low_threshold), float(high_threshold), float(sigma), relative, unit,
+                                    backend)
+        parts.append(_Prepared(pts))
         sizes.append(part.shape[0])
     del grey
     prep = _merge(parts, h, w, sizes)
@@ -419,13 +409,10 @@ def _hough_grey(grey: torch.Tensor, r_min: float, r_max: float, min_distance: fl
 def _resolve_backend(input: torch.Tensor, backend: object, relative: bool, low: float, high: float) -> str:
     """The edge backend of :func:`hough_circles`: ``"torch"`` or ``"opencv"`` (checked)."""
     check_choice(backend, "backend", BACKENDS)
-    records = torch.is_grad_enabled() and input.requires_grad
-    usable = (input.device.type == "cpu" and not records and not relative
-              and input.dtype in (torch.uint8, torch.float32) and applicable(low, high, _Q_UNIT_RANGE))
-    if backend == "opencv" and not usable:
+    if backend == "opencv" and not usable(input, relative, low, high):
         if input.device.type != "cpu":
             why = f"CPU tensors, got input on {input.device}"
-        elif records:
+        elif torch.is_grad_enabled() and input.requires_grad:
             why = "no autograd (it is not differentiable), but input requires grad"
         elif relative:
             why = "absolute thresholds (relative=False)"
@@ -434,7 +421,7 @@ def _resolve_backend(input: torch.Tensor, backend: object, relative: bool, low: 
         else:
             why = f"thresholds up to {_MAX_THRESHOLD / (8 * _Q_UNIT_RANGE):.3g}, got {max(low, high)}"
         raise ValueError(f"backend='opencv' needs {why}; use backend='torch' or 'auto'")
-    return "opencv" if backend == "opencv" or (backend == "auto" and usable) else "torch"
+    return resolve(str(backend), input, relative, low, high)
 
 
 def _grey(input: torch.Tensor) -> torch.Tensor:
@@ -467,7 +454,7 @@ def _coarse_to_fine(input: torch.Tensor, f: int, r_min: float, r_max: float, min
         crop, origin = crops(input, idx // k, circles[idx, :2], size)
         crop = _grey(crop)
         fine, fine_score, ok = refine_in_crops(crop, origin, circles[idx], (lo_r, hi_r), m, low_threshold,
-                                               high_threshold, sigma, polarity)
+                                               high_threshold, sigma, polarity, backend)
         circles = circles.clone()
         circles[idx] = fine
         score = score.clone()
