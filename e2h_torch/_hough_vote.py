@@ -252,28 +252,46 @@ def _image_ranges(batch: torch.Tensor, batch_size: int) -> List[Tuple[int, int]]
 
 def _vote_fast(pts: EdgePoints, ux: torch.Tensor, uy: torch.Tensor, sr: torch.Tensor, wr: torch.Tensor,
                batch_size: int, hp: int, wp: int, pad: int, ha: int, wa: int, clamp: bool, per: int) -> torch.Tensor:
-    """No-autograd voting: per image, chunks of consecutive points with all
-    their samples (their votes land in a band of rows, which stays in cache),
-    computed in place in preallocated buffers; the four taps are scattered
-    with ``scatter_add_`` at shifted views of the accumulator."""
+    """No-autograd voting, computed in place in preallocated buffers; the
+    four taps are scattered with ``scatter_add_`` at shifted views of the
+    accumulator.
+
+    The padded accumulators of a group of images are stacked vertically in
+    one buffer (image ``b``'s rows start at ``(b - first) * hp``; the padding
+    keeps every vote inside its own image), so the chunks of consecutive
+    points (sorted by image, then row: their votes land in a band of rows,
+    which stays in cache) run over the whole group, not image by image. A
+    group holds as many images as keep the flat index exact in the float
+    dtype (one conversion per tap set); with clamping (votes brought back
+    to each image's border) every image is its own group.
+    """
     dtype, device = ux.dtype, ux.device
     ns = sr.shape[0]
     m = ns * min(per, ux.numel())
-    exact = hp * wp < 2 ** (24 if dtype == torch.float32 else 53) and dtype in (torch.float32, torch.float64)
+    exact_limit = 2 ** (24 if dtype == torch.float32 else 53)
+    floating = dtype in (torch.float32, torch.float64)
+    group = 1 if clamp or not floating else max(1, min(batch_size, (exact_limit - 1) // (hp * wp)))
+    exact = floating and group * hp * wp < exact_limit
     bx, by, x0, y0, wv, w1, w11, t = (torch.empty(m, dtype=dtype, device=device) for _ in range(8))
     idx = torch.empty(m, dtype=torch.long, device=device)
-    acc = torch.empty(hp * wp, dtype=dtype, device=device)
+    acc = torch.empty(group * hp * wp, dtype=dtype, device=device)
     fwp = torch.tensor(float(wp), dtype=dtype, device=device)
     out = torch.zeros(batch_size, ha, wa, dtype=dtype, device=device)
-    for b, (s0, s1) in enumerate(_image_ranges(pts.batch, batch_size)):
+    ranges = _image_ranges(pts.batch, batch_size)
+    for g0 in range(0, batch_size, group):
+        g1 = min(batch_size, g0 + group)
+        s0, s1 = ranges[g0][0], ranges[g1 - 1][1]
         if s1 <= s0:
             continue
-        acc.zero_()
+        a = acc[: (g1 - g0) * hp * wp]
+        a.zero_()
+        # rows of the stacked accumulator: the image's offset added once per point
+        vy = uy[s0:s1] if g1 - g0 == 1 else uy[s0:s1] + (pts.batch[s0:s1] - g0).to(dtype) * float(hp)
         for p0 in range(s0, s1, per):
             p1 = min(p0 + per, s1)
             k = ns * (p1 - p0)
             cx = torch.addcmul(ux[p0:p1], sr, pts.nx[p0:p1], out=bx[:k].view(ns, -1))
-            cy = torch.addcmul(uy[p0:p1], sr, pts.ny[p0:p1], out=by[:k].view(ns, -1))
+            cy = torch.addcmul(vy[p0 - s0:p1 - s0], sr, pts.ny[p0:p1], out=by[:k].view(ns, -1))
             if clamp:  # votes outside the padded accumulator go to its border, outside the crop
                 cx.clamp_(0.0, float(wp - 2))
                 cy.clamp_(0.0, float(hp - 2))
@@ -293,11 +311,11 @@ def _vote_fast(pts: EdgePoints, ux: torch.Tensor, uy: torch.Tensor, sr: torch.Te
             a10.sub_(a11)  # w (1 - fx) fy
             a01 = fx.mul_(w)  # w fx (1 - fy)
             w.sub_(a01)  # w (1 - fx) (1 - fy)
-            acc.scatter_add_(0, ik, w)
-            acc[1:].scatter_add_(0, ik, a01)
-            acc[wp:].scatter_add_(0, ik, a10)
-            acc[wp + 1:].scatter_add_(0, ik, a11)
-        out[b] = acc.view(hp, wp)[pad:pad + ha, pad:pad + wa]
+            a.scatter_add_(0, ik, w)
+            a[1:].scatter_add_(0, ik, a01)
+            a[wp:].scatter_add_(0, ik, a10)
+            a[wp + 1:].scatter_add_(0, ik, a11)
+        out[g0:g1] = a.view(g1 - g0, hp, wp)[:, pad:pad + ha, pad:pad + wa]
     return out
 
 
