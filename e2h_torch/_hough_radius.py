@@ -195,6 +195,12 @@ def _solve3(a: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
     return torch.where(ok, sol[..., 0], torch.zeros_like(sol[..., 0]))
 
 
+def _weighted_gram(wt: torch.Tensor, *cols: torch.Tensor) -> torch.Tensor:
+    """``sum_n wt[n] c_i[n] c_j[n]`` for columns ``c`` (B, C, N) each: (B, C, K, K), one batched matmul."""
+    x = torch.stack(cols, dim=-1)  # (B, C, N, K)
+    return (x * wt[..., None]).transpose(-1, -2) @ x
+
+
 def fit_circle(
     win: Window, centre: torch.Tensor, radius: torch.Tensor, sign: float, *,
     bands: Tuple[float, ...] = (1.5, 1.0, 1.0),
@@ -221,11 +227,9 @@ def fit_circle(
     wt = torch.where(ok & (e.abs() < 1.0), win.w * (1.0 - e * e) ** 2, torch.zeros_like(d))
     sw = wt.sum(-1)
     has = sw > 1e-9
-    z = vx * vx + vy * vy
-    cols = torch.stack([vx, vy, torch.ones_like(vx)], dim=-1)  # (B, C, N, 3)
-    a = torch.einsum("bcn,bcni,bcnj->bcij", wt, cols, cols)
-    rhs = -torch.einsum("bcn,bcn,bcni->bci", wt, z, cols)
-    sol = _solve3(a, rhs)
+    # the normal equations of the algebraic fit and their right-hand side in one weighted Gram matrix
+    m = _weighted_gram(wt, vx, vy, torch.ones_like(vx), vx * vx + vy * vy)
+    sol = _solve3(m[..., :3, :3], -m[..., :3, 3])
     ncx = cx - 0.5 * sol[..., 0]
     ncy = cy - 0.5 * sol[..., 1]
     nr2 = 0.25 * (sol[..., 0] ** 2 + sol[..., 1] ** 2) - sol[..., 2]
@@ -241,12 +245,9 @@ def fit_circle(
         wt = torch.where(ok & (e.abs() < 1.0), win.w * (1.0 - e * e) ** 2, torch.zeros_like(d))
         sw = wt.sum(-1)
         has = sw > 1e-9
-        jx = -vx / d
-        jy = -vy / d
-        jac = torch.stack([jx, jy, -torch.ones_like(jx)], dim=-1)
-        a = torch.einsum("bcn,bcni,bcnj->bcij", wt, jac, jac)
-        g = torch.einsum("bcn,bcn,bcni->bci", wt, res, jac)
-        step = -_solve3(a, g)
+        # Gauss-Newton: J^T W J and J^T W r in one weighted Gram matrix of [J, r]
+        m = _weighted_gram(wt, -vx / d, -vy / d, torch.full_like(d, -1.0), res)
+        step = -_solve3(m[..., :3, :3], m[..., :3, 3])
         sane = has & (step.abs().amax(-1) < 2.0)
         cx = torch.where(sane, cx + step[..., 0], cx)
         cy = torch.where(sane, cy + step[..., 1], cy)
