@@ -81,12 +81,24 @@ Algorithm
 Memory: :func:`hough_circles` computes edge features on sub-batches of at
 most ``EDGE_CHUNK_PIXELS`` pixels and keeps only the sparse edge points
 (sorted by pixel index: the annulus around a candidate is found by binary
-search, no dense map is kept); votes are scattered image by image into one
-padded accumulator, in chunks of ``VOTE_CHUNK`` samples; the output keeps one
-(B, H / f, W / f) accumulator per band at a time.
+search, no dense map is kept); votes are scattered into the padded
+accumulators of a group of images stacked in one buffer, in chunks of
+``VOTE_CHUNK`` samples; the output keeps one (B, H / f, W / f) accumulator
+per band at a time.
+
+Edge backends (``backend``): the edge points of step 1 come from the torch
+ops of :func:`~e2h_torch.edges.edge_features` (any device, differentiable)
+or, on CPU without autograd, from OpenCV's kernels computing the same
+edges (``_edges_opencv``: ``cv2.sepFilter2D``, ``cv2.Sobel``, ``cv2.Canny``
+on the Sobel sums rounded to int16; the points' positions, directions and
+weights from the float gradients, equal to the torch path's up to float
+rounding; the edge masks differ where a comparison falls within the int16
+rounding, about 0.1 % of the edge pixels). ``"auto"`` picks OpenCV where it
+applies; ``tools/accuracy_hough.py`` gives the same RMSE to 3 digits with
+either.
 
 Speed (CPU, inference): without autograd the votes are computed in place in
-preallocated, cache-sized buffers and scattered with ``scatter_add_``
+preallocated buffers and scattered with ``scatter_add_``
 (``_hough_vote._vote_fast``); with autograd, a differentiable ``index_add``
 path gives the same accumulator.
 

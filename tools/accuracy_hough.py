@@ -28,9 +28,11 @@ Gaussian of about 1 px, as this project's default ``sigma=1.0``):
   threshold=0.1)``, otherwise its defaults (sigma=1, edge thresholds, least-
   squares refinement); threshold 0.1 = a full circle of ~26 grey levels of
   edge contrast, low for the blurred cases as the peers' accumulator
-  thresholds are; and the same with ``downsample=2`` (coarse-to-fine: found on
-  the image area-averaged by 2, located in full-resolution crops; images with
-  ``r_lo / 2 < 4`` px use ``downsample=1``).
+  thresholds are; and the same with ``downsample=2`` and ``3`` (coarse-to-fine:
+  found on the image area-averaged by 2 or 3, located in full-resolution crops;
+  an image whose ``r_lo / f < 4`` px uses the largest factor that fits, down to
+  1). ``--backend`` sets ``hough_circles(backend=...)`` (default ``auto``:
+  OpenCV's edge kernels on CPU; ``torch``: the torch ops).
 
 Speed (``--speed``): 720x1280 frames with 4 circles (r 15-35) on texture with
 rectangles, lines and noise; radius range 15-35; ms per frame (best of
@@ -45,7 +47,7 @@ scale): ``low_threshold=50/2040, high_threshold=100/2040`` (``SPEED_EDGE``).
 
 Usage::
 
-    python tools/accuracy_hough.py [--n 40] [--seed 0]
+    python tools/accuracy_hough.py [--n 40] [--seed 0] [--backend auto|torch|opencv]
     python tools/accuracy_hough.py --speed-only [--repeat 3] [--threads 1]
 """
 from __future__ import annotations
