@@ -11,14 +11,17 @@ then come from the same sub-pixel localisation
 (:func:`~e2h_torch._hough_vote.points_at`) as the torch path's.
 
 The one difference is in the edge mask: ``cv2.Canny`` takes int16
-gradients, the float Sobel sums rounded to ``1 / q`` with ``q = 8000`` for
-images in [0, 1] (1/32 of a grey level; for a wider range q shrinks so that
-the largest possible sum fits). The mask differs from the torch path's only
-at pixels where a comparison of NMS, threshold or sector boundary falls
-within that rounding (44 of 44 539 edge pixels on the benchmark frames at
-half resolution). The points' positions, directions and weights come from
-the float gradients, equal to the torch path's up to float rounding. Not
-differentiable (NumPy arrays); CPU tensors only.
+gradients, the float Sobel sums rounded to ``1 / q`` (:func:`gradient_scale`:
+``q = 8000`` for images in [0, 1] with thresholds up to 0.5, i.e. 1/32 of a
+grey level; smaller where the image's range or the high threshold would not
+fit in int16). The mask differs from the torch path's only at pixels where a
+comparison of NMS, threshold or sector boundary falls within that rounding
+(44 of 44 539 edge pixels on the benchmark frames at half resolution; on
+binary, aliased images, full of exact ties between neighbours, a few per
+cent; tested). The
+points' positions, directions and weights come from the float gradients,
+equal to the torch path's up to float rounding. Not differentiable (NumPy
+arrays); CPU tensors only.
 """
 from __future__ import annotations
 
@@ -29,29 +32,26 @@ import torch
 
 from ._hough_vote import EdgePoints, edge_points, get_edge_features, points_at
 
-#: Fixed-point scale of the int16 gradients for images within [0, 1]: a Sobel
-#: sum is at most 4 x the image range, 4 * 8000 = 32 000 < 32 767.
-_Q_UNIT_RANGE = 8000.0
+#: Edge backends of the circle Hough transform.
+BACKENDS = ("auto", "torch", "opencv")
+#: The largest fixed-point scale of the int16 gradients: for images within
+#: [0, 1] a Sobel sum is at most 4, and 4 * 8000 = 32 000 < 32 767.
+_Q_MAX = 8000.0
 _INT16_SUM = 32000.0
 #: cv2.Canny clips its L2 thresholds at 32 767 (in the int16 units).
 _MAX_THRESHOLD = 32767.0
 
 
-#: Edge backends of the circle Hough transform.
-BACKENDS = ("auto", "torch", "opencv")
-
-
-def usable(x: torch.Tensor, relative: bool, low: float, high: float) -> bool:
+def usable(x: torch.Tensor, relative: bool) -> bool:
     """Whether the OpenCV path applies to images ``x`` (of the dtype given to the transform)."""
     records = torch.is_grad_enabled() and x.requires_grad
-    return (x.device.type == "cpu" and not records and not relative and x.dtype in (torch.uint8, torch.float32)
-            and applicable(low, high, _Q_UNIT_RANGE))
+    return x.device.type == "cpu" and not records and not relative and x.dtype in (torch.uint8, torch.float32)
 
 
-def resolve(backend: str, x: torch.Tensor, relative: bool, low: float, high: float) -> str:
+def resolve(backend: str, x: torch.Tensor, relative: bool) -> str:
     """``"auto"`` -> ``"opencv"`` where :func:`usable`, else ``"torch"``; other names unchanged."""
     if backend == "auto":
-        return "opencv" if usable(x, relative, low, high) else "torch"
+        return "opencv" if usable(x, relative) else "torch"
     return backend
 
 
@@ -59,31 +59,34 @@ def dense_edge_points(grey: torch.Tensor, low: float, high: float, sigma: float,
                       backend: str) -> EdgePoints:
     """Edge points of (B, 1, H, W) float ``grey`` by the torch ops or (``backend="opencv"``) OpenCV's.
 
-    The OpenCV path falls back to the torch ops where the thresholds do
-    not fit its int16 gradients for this image's range. Non-finite input
-    raises ``ValueError`` on either path.
+    Non-finite input raises ``ValueError`` on either path.
     """
     if backend == "opencv":
         from .edges import _check_finite, _gaussian_taps
 
         _check_finite(grey)
-        q = gradient_scale(grey)
-        if applicable(low, high, q):
-            return opencv_edge_points(grey.float(), low, high, _gaussian_taps(sigma) if sigma > 0 else None, unit, q)
+        q = gradient_scale(grey, low, high)
+        return opencv_edge_points(grey.float(), low, high, _gaussian_taps(sigma) if sigma > 0 else None, unit, q)
     mag, edges, gx, gy = get_edge_features(grey, low, high, sigma, relative, True)
     return edge_points(mag, gx, gy, edges, unit=unit)
 
 
-def gradient_scale(grey: torch.Tensor) -> float:
-    """The fixed-point scale q of the int16 Sobel sums of ``grey`` (float): 8000 for a range within [0, 1]."""
+def gradient_scale(grey: torch.Tensor, low: float, high: float) -> float:
+    """The fixed-point scale q of the int16 Sobel sums of float ``grey`` for thresholds ``low``, ``high``.
+
+    The largest of at most 8000 with which every Sobel sum (at most 4 x the
+    image's range) and the thresholds (a magnitude is a Sobel sum / 8) fit
+    in int16: 8000 for images in [0, 1] and thresholds up to 0.5.
+    """
     lo, hi = torch.aminmax(grey)
-    span = max(float(hi) - float(lo), 1.0)
-    return min(_Q_UNIT_RANGE, _INT16_SUM / (4.0 * span))
-
-
-def applicable(low: float, high: float, q: float) -> bool:
-    """Whether cv2.Canny can take the thresholds (as Sobel sums of a float image, scale 1/8) at scale ``q``."""
-    return 8.0 * max(low, high) * q <= _MAX_THRESHOLD
+    span = float(hi) - float(lo)
+    q = _Q_MAX
+    if span > 1.0:
+        q = min(q, _INT16_SUM / (4.0 * span))
+    top = max(low, high)
+    if top > 0:
+        q = min(q, _MAX_THRESHOLD / (8.0 * top))
+    return q
 
 
 def opencv_edge_points(grey: torch.Tensor, low: float, high: float, taps: Optional[List[float]], unit: float,
@@ -93,10 +96,11 @@ def opencv_edge_points(grey: torch.Tensor, low: float, high: float, taps: Option
     Args:
         grey: the images, intensities on the scale of the thresholds.
         low, high: hysteresis thresholds on the gradient magnitude (intensity
-            per pixel); ``applicable(low, high, q)`` must hold.
+            per pixel).
         taps: the 1-D Gaussian kernel (None: no smoothing).
         unit: the unit edge strength (weights are divided by it).
-        q: the fixed-point scale (:func:`gradient_scale`).
+        q: the fixed-point scale (:func:`gradient_scale`), so that the
+            thresholds and every Sobel sum fit in int16.
 
     Returns:
         :class:`~e2h_torch._hough_vote.EdgePoints` sorted by flat pixel

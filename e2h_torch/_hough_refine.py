@@ -148,7 +148,7 @@ def refine_in_crops(crop: torch.Tensor, origin: torch.Tensor, coarse: torch.Tens
     from ._edges_opencv import dense_edge_points, resolve
     from .hough import _SIGNS, locate, unit_edge_strength
 
-    backend = resolve(backend, crop, False, low, high)
+    backend = resolve(backend, crop, False)
     pts = dense_edge_points(crop, low, high, sigma, False, unit_edge_strength(sigma), backend)
     size = crop.shape[-1]
     local = (coarse[:, :2] - origin)[:, None]  # (N, 1, 2) the coarse centre in crop coordinates

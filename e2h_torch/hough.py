@@ -93,7 +93,8 @@ edges (``_edges_opencv``: ``cv2.sepFilter2D``, ``cv2.Sobel``, ``cv2.Canny``
 on the Sobel sums rounded to int16; the points' positions, directions and
 weights from the float gradients, equal to the torch path's up to float
 rounding; the edge masks differ where a comparison falls within the int16
-rounding, about 0.1 % of the edge pixels). ``"auto"`` picks OpenCV where it
+rounding, about 0.1 % of the edge pixels of natural images, a few per cent on
+binary images full of exact ties). ``"auto"`` picks OpenCV where it
 applies; ``tools/accuracy_hough.py`` gives the same RMSE to 3 digits with
 either.
 
@@ -125,7 +126,7 @@ import torch
 from torch import nn
 
 from ._checks import FLOAT_DTYPES, IMAGE_DTYPES, check_choice, check_image, check_number, check_same_device, check_tensor
-from ._edges_opencv import _MAX_THRESHOLD, _Q_UNIT_RANGE, BACKENDS, dense_edge_points, resolve, usable
+from ._edges_opencv import BACKENDS, dense_edge_points, resolve, usable
 from ._flat_tiles import tiled_edge_points
 from .edges import _check_finite
 from ._hough_refine import area_downsample, crop_size, crops, refine_in_crops, to_full_resolution
@@ -344,11 +345,10 @@ def hough_circles(
             kernels (``cv2.sepFilter2D``, ``cv2.Sobel``, ``cv2.Canny``) on the
             Sobel sums rounded to int16 (1/32 of a grey level for images in
             [0, 1]; the edge masks differ only where a comparison falls
-            within that rounding, about 0.1 % of the edge pixels): several
-            times faster; CPU tensors, no autograd, absolute thresholds up to
-            about 0.5 (in [0, 1] units) only. ``"auto"`` (default): ``"opencv"``
-            where it applies (CPU, no autograd recording, absolute thresholds
-            in range, uint8 or float32 input), else ``"torch"``. The fine
+            within that rounding, about 0.1 % of the edge pixels of natural images): several
+            times faster; CPU tensors, no autograd, absolute thresholds, uint8
+            or float32 input only. ``"auto"`` (default): ``"opencv"`` where it
+            applies, else ``"torch"``. The fine
             stage of ``downsample > 1`` uses the same backend.
 
     Returns:
@@ -376,7 +376,7 @@ def hough_circles(
         if relative:
             raise ValueError("downsample > 1 needs absolute thresholds (relative=False): the crops of the fine "
                              "stage have other maxima than the whole image")
-    backend = _resolve_backend(input, backend, relative, float(low_threshold), float(high_threshold))
+    backend = _resolve_backend(input, backend, relative)
     if input.shape[0] == 0:
         dtype = input.dtype if input.dtype in (torch.float32, torch.float64) else torch.float32
         return _empty(0, int(max_circles), dtype, input.device)
@@ -418,22 +418,20 @@ def _hough_grey(grey: torch.Tensor, r_min: float, r_max: float, min_distance: fl
                    radius_step, candidate_fraction, sigma)
 
 
-def _resolve_backend(input: torch.Tensor, backend: object, relative: bool, low: float, high: float) -> str:
+def _resolve_backend(input: torch.Tensor, backend: object, relative: bool) -> str:
     """The edge backend of :func:`hough_circles`: ``"torch"`` or ``"opencv"`` (checked)."""
     check_choice(backend, "backend", BACKENDS)
-    if backend == "opencv" and not usable(input, relative, low, high):
+    if backend == "opencv" and not usable(input, relative):
         if input.device.type != "cpu":
             why = f"CPU tensors, got input on {input.device}"
         elif torch.is_grad_enabled() and input.requires_grad:
             why = "no autograd (it is not differentiable), but input requires grad"
         elif relative:
             why = "absolute thresholds (relative=False)"
-        elif input.dtype not in (torch.uint8, torch.float32):
-            why = f"uint8 or float32 input, got {str(input.dtype).replace('torch.', '')}"
         else:
-            why = f"thresholds up to {_MAX_THRESHOLD / (8 * _Q_UNIT_RANGE):.3g}, got {max(low, high)}"
+            why = f"uint8 or float32 input, got {str(input.dtype).replace('torch.', '')}"
         raise ValueError(f"backend='opencv' needs {why}; use backend='torch' or 'auto'")
-    return resolve(str(backend), input, relative, low, high)
+    return resolve(str(backend), input, relative)
 
 
 def _grey(input: torch.Tensor) -> torch.Tensor:

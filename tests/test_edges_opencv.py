@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from e2h_torch._edges_opencv import applicable, gradient_scale, opencv_edge_points
+from e2h_torch._edges_opencv import gradient_scale, opencv_edge_points
 from e2h_torch._hough_vote import edge_points, get_edge_features
 from e2h_torch.edges import _gaussian_taps
 from e2h_torch.hough import CircleHough, hough_circles, unit_edge_strength
@@ -40,7 +40,7 @@ def test_edge_points_match_the_torch_path(sigma):
     low, high = 0.02, 0.05
     ref = torch_points(x, low, high, sigma)
     taps = _gaussian_taps(sigma) if sigma > 0 else None
-    got = opencv_edge_points(x, low, high, taps, unit_edge_strength(sigma), gradient_scale(x))
+    got = opencv_edge_points(x, low, high, taps, unit_edge_strength(sigma), gradient_scale(x, low, high))
     assert ref.flat.numel() > 1000
     # the same pixels except where a comparison falls within the int16 rounding
     common, ia, ib = _intersect(ref.flat, got.flat)
@@ -63,7 +63,7 @@ def _intersect(a, b):
 def test_sorted_by_pixel_and_uint8_scale():
     x8 = (scene() * 255).round().to(torch.uint8)
     xf = x8.float() / 255
-    got = opencv_edge_points(xf, 0.02, 0.05, _gaussian_taps(1.0), 1.0, gradient_scale(xf))
+    got = opencv_edge_points(xf, 0.02, 0.05, _gaussian_taps(1.0), 1.0, gradient_scale(xf, 0.02, 0.05))
     assert bool((got.flat[1:] > got.flat[:-1]).all())
     # uint8 input of hough_circles is scaled to [0, 1] first: the same circles either way
     a = hough_circles(x8, (12, 25), backend="opencv")
@@ -73,12 +73,37 @@ def test_sorted_by_pixel_and_uint8_scale():
 
 def test_wide_range_images_use_a_smaller_scale():
     x = scene() * 300.0  # intensities up to 300: the int16 sums must not saturate
-    q = gradient_scale(x)
+    q = gradient_scale(x, 6.0, 15.0)
     assert q < 8000 and 4 * 300 * q <= 32767
     ref = torch_points(x, 6.0, 15.0, 1.0)
     got = opencv_edge_points(x, 6.0, 15.0, _gaussian_taps(1.0), unit_edge_strength(1.0), q)
     common, _, _ = _intersect(ref.flat, got.flat)
-    assert common.numel() >= 0.99 * ref.flat.numel()
+    assert common.numel() >= 0.99 * ref.flat.numel() > 500
+
+
+def test_high_thresholds_use_a_smaller_scale():
+    # thresholds above 0.5 (in [0, 1] units) would not fit cv2.Canny's int16 units at q = 8000:
+    # two binary (aliased) unit-contrast disks, no smoothing: magnitudes up to ~0.7 on the diagonals
+    yy, xx = torch.meshgrid(torch.arange(120.0), torch.arange(160.0), indexing="ij")
+    x = torch.zeros(1, 1, 120, 160)
+    for cx, cy, r in ((50.3, 60.6, 20.2), (118.7, 55.1, 16.4)):
+        x[0, 0] = torch.maximum(x[0, 0], ((xx - cx) ** 2 + (yy - cy) ** 2 < r * r).float())
+    low, high = 0.3, 0.52
+    q = gradient_scale(x, low, high)
+    assert 8 * high * q <= 32767 and q < 8000
+    ref = torch_points(x, low, high, 0.0)
+    got = opencv_edge_points(x, low, high, None, unit_edge_strength(0.0), q)
+    common, _, _ = _intersect(ref.flat, got.flat)
+    # binary images are full of exact ties (equal neighbours in NMS), which the int16 rounding can break
+    # the other way: a few per cent of their edge pixels differ, the circles do not
+    assert common.numel() >= 0.9 * max(ref.flat.numel(), got.flat.numel()) and ref.flat.numel() > 100
+    kw = dict(max_circles=4, threshold=0.3, low_threshold=low, high_threshold=high, sigma=0.0)
+    a = hough_circles(x, (12, 25), backend="torch", **kw)
+    b = hough_circles(x, (12, 25), backend="opencv", **kw)
+    assert torch.equal(a.valid, b.valid) and int(a.valid.sum()) == 2
+    # the two disks score within 1 % of each other: compare them as a set (sorted by x)
+    ca, cb = (sorted(r.circles[0, :2].tolist()) for r in (a, b))
+    assert max(abs(u - v) for p, q in zip(ca, cb) for u, v in zip(p, q)) < 0.05
 
 
 def test_same_circles_as_the_torch_backend():
@@ -127,7 +152,6 @@ def test_auto_uses_torch_where_opencv_does_not_apply():
 
 @pytest.mark.parametrize("kwargs,match", [
     (dict(relative=True), "absolute thresholds"),
-    (dict(low_threshold=0.3, high_threshold=0.6), "thresholds up to"),
     (dict(backend="cuda"), "backend"),
 ])
 def test_opencv_backend_errors(kwargs, match):
@@ -151,7 +175,8 @@ def test_module_takes_the_backend():
     assert torch.equal(m(x).circles, hough_circles(x, (12, 25), backend="torch", max_circles=3).circles)
 
 
-def test_applicable_bounds():
-    assert applicable(0.1, 0.2, 8000.0)
-    assert not applicable(0.1, 0.6, 8000.0)
-    assert math.isclose(gradient_scale(torch.rand(1, 1, 9, 9)), 8000.0)
+def test_gradient_scale():
+    assert math.isclose(gradient_scale(torch.rand(1, 1, 9, 9), 0.1, 0.2), 8000.0)
+    assert math.isclose(gradient_scale(torch.rand(1, 1, 9, 9) * 10, 0.1, 0.2), 32000.0 / (4 * 10), rel_tol=0.2)
+    assert math.isclose(gradient_scale(torch.rand(1, 1, 9, 9), 0.1, 1.0), 32767.0 / 8.0)
+    assert gradient_scale(torch.zeros(1, 1, 9, 9), 0.0, 0.0) == 8000.0
