@@ -342,14 +342,14 @@ def hough_circles(
         backend: how the (dense) edge points are computed. ``"torch"``: the
             torch ops of :func:`~e2h_torch.edges.edge_features`, on any
             device, differentiable. ``"opencv"``: the same edges by OpenCV's
-            kernels (``cv2.sepFilter2D``, ``cv2.Sobel``, ``cv2.Canny``) on the
-            Sobel sums rounded to int16 (1/32 of a grey level for images in
-            [0, 1]; the edge masks differ only where a comparison falls
-            within that rounding, about 0.1 % of the edge pixels of natural images): several
-            times faster; CPU tensors, no autograd, absolute thresholds, uint8
-            or float32 input only. ``"auto"`` (default): ``"opencv"`` where it
-            applies, else ``"torch"``. The fine
-            stage of ``downsample > 1`` uses the same backend.
+            kernels (``cv2.sepFilter2D``, ``cv2.Sobel``, ``cv2.Canny``) on
+            the Sobel sums rounded to int16 (1/32 of a grey level for images
+            in [0, 1]; the edge masks differ only where a comparison falls
+            within that rounding, about 0.1 % of the edge pixels of natural
+            images), several times faster; CPU tensors, no autograd,
+            absolute thresholds, uint8 or float32 input only. ``"auto"``
+            (default): ``"opencv"`` where it applies, else ``"torch"``. The
+            fine stage of ``downsample > 1`` uses the same backend.
 
     Returns:
         :class:`HoughResult`; float32 for uint8 input, else the input's float
