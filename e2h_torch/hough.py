@@ -500,6 +500,7 @@ class CircleHough(nn.Module):
                       self.options.get("threshold", 0.2), self.options.get("polarity", "both"),
                       self.options.get("refine", "fit"), self.options.get("radius_step", 0.5),
                       self.options.get("candidate_fraction", 0.5))
+        check_choice(self.options.get("backend", "auto"), "backend", BACKENDS)
 
     def forward(self, input: torch.Tensor) -> HoughResult:
         return hough_circles(input, self.radius_range, **self.options)  # type: ignore[arg-type]

@@ -173,6 +173,8 @@ def test_module_takes_the_backend():
     m = CircleHough((12, 25), backend="torch", max_circles=3)
     assert "backend='torch'" in repr(m)
     assert torch.equal(m(x).circles, hough_circles(x, (12, 25), backend="torch", max_circles=3).circles)
+    with pytest.raises(ValueError, match="backend"):
+        CircleHough((12, 25), backend="gpu")
 
 
 def test_gradient_scale():
