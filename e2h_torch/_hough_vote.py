@@ -20,9 +20,12 @@ import torch.nn.functional as F
 #: the same at ``downsample`` 2 and 3.
 VOTE_CHUNK = 1 << 17
 #: Downsampling factor of the vote accumulator for bands with
-#: ``r_lo >= ACC_FACTOR_MIN_RADIUS`` (see :func:`accumulator_factor`).
+#: ``r_lo >= ACC_FACTOR_MIN_RADIUS`` (see :func:`accumulator_factor`). From 5 px
+#: (6 before): tools/accuracy_hough.py gives the same RMSE to 4 digits, the tests
+#: of r 5.2-7.8 locate within 0.1 px, and ``downsample=3`` at r 15-35 (coarse
+#: r_lo = 5) runs about 9 % faster.
 ACC_FACTOR = 2
-ACC_FACTOR_MIN_RADIUS = 6.0
+ACC_FACTOR_MIN_RADIUS = 5.0
 
 
 class EdgePoints(NamedTuple):

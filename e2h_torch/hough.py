@@ -36,7 +36,7 @@ Algorithm
    with weight ``w * dr / (2 pi r)``, split bilinearly over the four
    accumulator pixels around the vote; votes outside the image are dropped.
    The accumulator is (B, H, W) per radius band, or, with ``refine="fit"``
-   and bands with ``r_lo >= 6`` px, (B, ceil(H / 2), ceil(W / 2)): downsampled
+   and bands with ``r_lo >= 5`` px, (B, ceil(H / 2), ceil(W / 2)): downsampled
    by a factor f = 2 (``_hough_vote.ACC_FACTOR``; accumulator pixel (i, j)
    is centred on image position (2 j + 0.5, 2 i + 0.5)), the votes still
    split bilinearly at their sub-pixel position in it; the least-squares fit

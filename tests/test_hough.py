@@ -504,14 +504,14 @@ def test_downsample_bad_arguments(kwargs, exc, match_):
         hough_circles(torch.zeros(1, 1, 40, 40), (10, 20), **kwargs)
 
 
-@pytest.mark.parametrize("r", [6.3, 7.1, 7.8])
+@pytest.mark.parametrize("r", [5.2, 5.7, 6.3, 7.1, 7.8])
 def test_small_radii_with_the_downsampled_accumulator(r):
-    """Bands from r_lo = 6 px vote into the 2x accumulator; the fit keeps full-resolution precision."""
+    """Bands from r_lo = 5 px vote into the 2x accumulator; the fit keeps full-resolution precision."""
     from e2h_torch._hough_vote import accumulator_factor
 
-    assert accumulator_factor(6.0) == 2
+    assert accumulator_factor(5.0) == 2 and accumulator_factor(4.9) == 1
     img = render(48, 56, [(25.37, 22.81, r, 0.8)], noise=2 / 255, texture=0.05, seed=int(10 * r))
-    res = hough_circles(img, (6.0, 9.0), max_circles=1)
+    res = hough_circles(img, (5.0, 8.0) if r < 6 else (6.0, 9.0), max_circles=1)
     x, y, rr = res.circles[0, 0].tolist()
     assert bool(res.valid[0, 0])
     assert math.hypot(x - 25.37, y - 22.81) < 0.1 and abs(rr - r) < 0.1
