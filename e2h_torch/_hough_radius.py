@@ -191,14 +191,21 @@ def _solve3(a: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
     ridge = 16 * torch.finfo(a.dtype).eps * tr + torch.finfo(a.dtype).tiny ** 0.5
     a = a + ridge[..., None, None] * eye
     sol, info = torch.linalg.solve_ex(a, rhs[..., None])
-    ok = (info == 0)[..., None] & torch.isfinite(sol[..., 0])
-    return torch.where(ok, sol[..., 0], torch.zeros_like(sol[..., 0]))
+    sol = sol[..., 0]
+    return torch.where((info == 0)[..., None] & torch.isfinite(sol), sol, 0.0)
 
 
 def _weighted_gram(wt: torch.Tensor, *cols: torch.Tensor) -> torch.Tensor:
     """``sum_n wt[n] c_i[n] c_j[n]`` for columns ``c`` (B, C, N) each: (B, C, K, K), one batched matmul."""
     x = torch.stack(cols, dim=-1)  # (B, C, N, K)
     return (x * wt[..., None]).transpose(-1, -2) @ x
+
+
+def _band_weights(win: Window, res: torch.Tensor, ok: torch.Tensor, tol: float) -> torch.Tensor:
+    """Edge weight times the Tukey biweight ``(1 - (res / tol)^2)^2`` of the residual; 0 outside the band or where
+    the direction is not consistent."""
+    u = (1.0 - (res * (1.0 / tol)).square()).clamp_min(0.0)
+    return torch.where(ok, win.w * u.square(), 0.0)
 
 
 def fit_circle(
@@ -223,8 +230,7 @@ def fit_circle(
     # Kasa, about the current centre for conditioning
     vx, vy, d, ok = _consistent(win, cx, cy, sign)
     tol = bands[0]
-    e = (d - r[..., None]) / tol
-    wt = torch.where(ok & (e.abs() < 1.0), win.w * (1.0 - e * e) ** 2, torch.zeros_like(d))
+    wt = _band_weights(win, d - r[..., None], ok, tol)
     sw = wt.sum(-1)
     has = sw > 1e-9
     # the normal equations of the algebraic fit and their right-hand side in one weighted Gram matrix
@@ -241,8 +247,7 @@ def fit_circle(
     for tol in bands[1:]:
         vx, vy, d, ok = _consistent(win, cx, cy, sign)
         res = d - r[..., None]
-        e = res / tol
-        wt = torch.where(ok & (e.abs() < 1.0), win.w * (1.0 - e * e) ** 2, torch.zeros_like(d))
+        wt = _band_weights(win, res, ok, tol)
         sw = wt.sum(-1)
         has = sw > 1e-9
         # Gauss-Newton: J^T W J and J^T W r in one weighted Gram matrix of [J, r]
