@@ -5,10 +5,11 @@ replicate-padded image, 3x3 Sobel of the replicate-padded blurred image,
 non-maximum suppression along the gradient direction quantised to 45 degree
 sectors, strictly greater than the upper / left neighbour and not less than
 the lower / right one, two strict thresholds on the L2 magnitude, 8-connected
-hysteresis), computed by ``cv2.sepFilter2D`` (float32), ``cv2.Sobel`` into
-int16 and ``cv2.Canny`` on those gradients, image by image; the edge points
-then come from the same sub-pixel localisation
-(:func:`~e2h_torch._hough_vote.points_at`) as the torch path's.
+hysteresis), computed image by image by ``cv2.sepFilter2D`` and ``cv2.Sobel``
+(float32), then ``cv2.Canny`` on int16 copies of the Sobel sums; the edge
+points come from the same sub-pixel localisation
+(:func:`~e2h_torch._hough_vote.points_at`) as the torch path's, on the float
+sums.
 
 The one difference is in the edge mask: ``cv2.Canny`` takes int16
 gradients, the float Sobel sums rounded to ``1 / q`` (:func:`gradient_scale`:
@@ -18,10 +19,9 @@ fit in int16). The mask differs from the torch path's only at pixels where a
 comparison of NMS, threshold or sector boundary falls within that rounding
 (44 of 44 539 edge pixels on the benchmark frames at half resolution; on
 binary, aliased images, full of exact ties between neighbours, a few per
-cent; tested). The
-points' positions, directions and weights come from the float gradients,
-equal to the torch path's up to float rounding. Not differentiable (NumPy
-arrays); CPU tensors only.
+cent; tested). The points' positions, directions and weights come from the
+float gradients, equal to the torch path's up to float rounding. Not
+differentiable (NumPy arrays); CPU tensors only.
 """
 from __future__ import annotations
 

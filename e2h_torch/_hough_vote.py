@@ -106,8 +106,7 @@ def edge_points(
 
 def points_at(mag: Optional[torch.Tensor], gxf: torch.Tensor, gyf: torch.Tensor, store: torch.Tensor,
               row_stride: int, batch: torch.Tensor, flat: torch.Tensor, xi: torch.Tensor, yi: torch.Tensor, h: int,
-              w: int, *, unit: float = 1.0, subpixel: bool = True, grad_scale: float = 1.0,
-              dtype: Optional[torch.dtype] = None) -> EdgePoints:
+              w: int, *, unit: float = 1.0, subpixel: bool = True, grad_scale: float = 1.0) -> EdgePoints:
     """:func:`edge_points` of given edge pixels, from flattened gradient storage.
 
     ``mag``, ``gxf``, ``gyf`` are 1-D; edge pixel ``i`` (image ``batch[i]``,
@@ -115,18 +114,15 @@ def points_at(mag: Optional[torch.Tensor], gxf: torch.Tensor, gyf: torch.Tensor,
     ``flat[i]``) is at ``store[i]`` in them, its neighbours along x at
     ``store[i] -+ 1`` and along y at ``store[i] -+ row_stride`` (a dense map:
     ``store = flat``, ``row_stride = w``; tiles with a halo work as well).
-    The gradients are ``grad_scale`` times the stored values (which may be
-    integers, e.g. fixed-point int16), in ``dtype`` (default ``gxf``'s).
-    ``mag`` None: the weights use the gradient's norm (the magnitude of an
-    edge pixel before NMS masking).
+    The gradients are ``grad_scale`` times the stored values (e.g. Sobel
+    sums, 8 x the derivative). ``mag`` None: the weights use the gradient's
+    norm (an edge pixel's magnitude, as NMS keeps it).
     """
-    dtype = dtype or gxf.dtype
+    dtype = gxf.dtype
 
     def take(t: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
         v = t.index_select(0, i)
-        if v.dtype != dtype:
-            v = v.to(dtype)
-        return v.mul_(grad_scale) if grad_scale != 1.0 else v
+        return v.mul_(grad_scale) if grad_scale != 1.0 else v  # a new tensor: scaled in place
 
     ax = take(gxf, store)
     ay = take(gyf, store)
