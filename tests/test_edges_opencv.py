@@ -182,3 +182,35 @@ def test_gradient_scale():
     assert math.isclose(gradient_scale(torch.rand(1, 1, 9, 9) * 10, 0.1, 0.2), 32000.0 / (4 * 10), rel_tol=0.2)
     assert math.isclose(gradient_scale(torch.rand(1, 1, 9, 9), 0.1, 1.0), 32767.0 / 8.0)
     assert gradient_scale(torch.zeros(1, 1, 9, 9), 0.0, 0.0) == 8000.0
+
+
+def test_auto_dispatch(monkeypatch):
+    """``auto`` takes the OpenCV path for CPU inference (coarse and fine stages) and the torch ops otherwise."""
+    import e2h_torch._edges_opencv as eo
+
+    calls = []
+    real = eo.opencv_edge_points
+    monkeypatch.setattr(eo, "opencv_edge_points", lambda *a, **k: calls.append(a[0].shape) or real(*a, **k))
+    x = scene()
+    hough_circles(x, (12, 25), max_circles=2)
+    assert len(calls) == 1
+    calls.clear()
+    hough_circles(x, (12, 25), max_circles=2, downsample=2)  # the coarse image, then the crops
+    assert len(calls) == 2 and calls[0][-1] == x.shape[-1] // 2 and calls[1][-1] < x.shape[-1] // 2
+    calls.clear()
+    hough_circles(x.clone().requires_grad_(True), (12, 25), max_circles=2)  # autograd: torch
+    hough_circles(x, (12, 25), max_circles=2, backend="torch")
+    hough_circles(x.double(), (12, 25), max_circles=2)
+    assert calls == []
+    with torch.no_grad():  # no recording: OpenCV again, whatever requires_grad says
+        hough_circles(x.clone().requires_grad_(True), (12, 25), max_circles=2)
+    assert len(calls) == 1
+
+
+def test_rgb_and_channels_last_input():
+    x = scene()
+    rgb = x.expand(-1, 3, -1, -1).contiguous(memory_format=torch.channels_last)
+    a = hough_circles(rgb, (12, 25), max_circles=3)
+    b = hough_circles(rgb, (12, 25), max_circles=3, backend="torch")
+    assert torch.equal(a.valid, b.valid) and int(a.valid.sum()) >= 2
+    assert (a.circles - b.circles).abs().max() < 0.01
