@@ -61,8 +61,10 @@ Algorithm
    distance with a Tukey weight, bands 1.5, 1, 1 px) to the sub-pixel edge
    points near the stage-4 circle; with a downsampled accumulator (whose
    peak may be 2-3 px off, for partial arcs or on clutter) the fit runs
-   twice: first with bands 3, 2 px, then as above from its circle. ``refine="centroid"`` stops after steps 3 and 4
-   (on a full-resolution accumulator).
+   twice: first with bands 3, 2 px, then as above from its circle; the
+   coarse stage of ``downsample > 1`` stops after the wide rounds (its
+   circles are fitted again at full resolution). ``refine="centroid"``
+   stops after steps 3 and 4 (on a full-resolution accumulator).
 6. *Score and selection.* ``score`` is an angular coverage: the final circle
    is cut into sectors of about 2 px of arc; each sector takes the largest
    edge strength among the direction-consistent edge points within 1 px of
@@ -333,8 +335,9 @@ def hough_circles(
             around it (radius window: the coarse radius +- ``1.5 *
             downsample`` px; the edge thresholds are the same). Validity
             comes from the coarse stage; centre, radius and score from the
-            fine one where it finds the circle (the fine stage is always a
-            least-squares fit, whatever ``refine``). Several times faster on large
+            fine one where it finds the circle (the coarse stage stops after
+            the wide fit rounds and the fine stage is always a least-squares
+            fit: ``refine`` has no effect). Several times faster on large
             frames, with the full-resolution precision; circles closer than
             a few pixels or below about 4 px of radius at the coarse scale are
             not separated. ``r_min / downsample`` must be >= 4; absolute
@@ -450,8 +453,10 @@ def _coarse_to_fine(input: torch.Tensor, f: int, r_min: float, r_max: float, min
 
     The input is downsampled (uint8 as uint8) and cropped before the grey
     conversion: only the small image and the crops become float."""
+    # the coarse stage only finds and scores the circles: the wide fit rounds, no final fit (the fine stage
+    # fits again at full resolution; tools/accuracy_hough.py: the same RMSE, 10-15 % faster)
     coarse = _hough_grey(_grey(area_downsample(input, f)), r_min / f, r_max / f, min_distance / f, max_circles, threshold,
-                         polarity, low_threshold, high_threshold, sigma, relative, refine, radius_step,
+                         polarity, low_threshold, high_threshold, sigma, relative, "wide", radius_step,
                          candidate_fraction, skip_flat, backend)
     b, k = coarse.valid.shape
     valid = coarse.valid
@@ -549,8 +554,10 @@ def locate(pts: EdgePoints, h: int, w: int, c0: torch.Tensor, lo: float, hi: flo
 
     ``coarse``: ``c0`` is only good to about a pixel (a downsampled
     accumulator or a coarser image): two rounds of the fit with wide bands
-    first. ``r0`` (B, C): a known approximate radius, instead of the radial
-    histogram's. Returns ``(centres (B, C, 2), radii (B, C), scores (B, C))``.
+    first. ``refine``: ``"fit"`` (then the final fit), ``"centroid"`` (no
+    fit) or ``"wide"`` (the wide rounds only: the coarse stage of
+    ``downsample > 1``). ``r0`` (B, C): a known approximate radius, instead of
+    the radial histogram's. Returns ``(centres (B, C, 2), radii (B, C), scores (B, C))``.
     """
     margin = 4.0 if coarse else 3.0
     win = gather_windows(pts, h, w, c0, lo - margin, hi + margin)
@@ -583,7 +590,7 @@ def _search(prep: _Prepared, b: int, h: int, w: int, r_min: float, r_max: float,
     cs, rs, ss, oks = [], [], [], []
     for lo, hi in radius_bands(r_min, r_max):
         radii = radius_samples(lo, hi, radius_step)
-        f = accumulator_factor(lo) if refine == "fit" else 1
+        f = accumulator_factor(lo) if refine in ("fit", "wide") else 1
         acc = vote_centres(pts, b, h, w, radii, signs, factor=f)
         if f == 1:  # 3x3 box sums, local maxima over 5x5 (see accumulator_peaks)
             full, box, nms = min(3.0, (hi - lo) + 1.0), 3, 2

@@ -472,6 +472,28 @@ def test_downsample_matches_full_resolution_and_finds_every_circle():
     assert torch.all(s[:-1] >= s[1:])  # sorted by score
 
 
+@pytest.mark.parametrize("f", [2, 3])
+def test_downsample_behaviour_cases(f):
+    """The behaviour cases of full resolution, coarse-to-fine: a half arc, a disk a third outside the image,
+    only the K strongest, nothing on texture."""
+    cx, cy, r = 64.37, 60.81, 25.0
+    arc = render(128, 128, [(cx, cy, r, 0.8)])
+    arc[..., : int(cy), :] = 0.2  # the upper half erased
+    m = match(found(hough_circles(arc, (18, 32), downsample=f)), cx, cy, tol=0.3)
+    assert m is not None and abs(m[2] - r) < 0.3
+    out = render(100, 100, [(8.4, 50.6, 20.0, 0.8)])
+    m = match(found(hough_circles(out, (15, 25), downsample=f)), 8.4, 50.6, tol=0.3)
+    assert m is not None and abs(m[2] - 20.0) < 0.3
+    if f == 2:  # r_min / f >= 4
+        truth = [(30.2, 30.4, 12.0, 0.95), (90.6, 30.1, 12.0, 0.45), (30.3, 90.7, 12.0, 0.7), (90.1, 90.2, 12.0, 0.3)]
+        img = render(120, 120, truth, bg=0.0)
+        rows = found(hough_circles(img, (10, 15), max_circles=2, downsample=f))
+        assert len(rows) == 2 and match(rows, 30.2, 30.4, tol=0.2) and match(rows, 30.3, 90.7, tol=0.2)
+        assert int(hough_circles(img, (10, 15), max_circles=6, downsample=f).valid.sum()) == 4
+    tex = render(128, 128, [], bg=0.5, texture=0.08, noise=5 / 255, seed=7)
+    assert not hough_circles(tex, (12, 20), downsample=f).valid.any()
+
+
 def test_downsample_uint8_rgb_batch_consistency_and_nothing_found():
     a = render(120, 160, [(50.3, 60.6, 18.0, 0.9)], seed=1)
     b = render(120, 160, [], seed=2)
