@@ -17,7 +17,7 @@ gradients, the float Sobel sums rounded to ``1 / q`` (:func:`gradient_scale`:
 grey level; smaller where the image's range or the high threshold would not
 fit in int16). The mask differs from the torch path's only at pixels where a
 comparison of NMS, threshold or sector boundary falls within that rounding
-(44 of 44 539 edge pixels on the benchmark frames at half resolution; on
+(under 0.2 % of the edge pixels of the benchmark frames at half resolution, tested; on
 binary, aliased images, full of exact ties between neighbours, a few per
 cent; tested). The points' positions, directions and weights come from the
 float gradients, equal to the torch path's up to float rounding. Not

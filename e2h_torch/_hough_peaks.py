@@ -132,10 +132,8 @@ def greedy_min_distance(xy: torch.Tensor, score: torch.Tensor, alive: torch.Tens
     # close[b, i, j]: candidate i ranks before j and is within min_distance of it
     close = (d2 < float(min_distance) ** 2) & torch.ones(c, c, dtype=torch.bool, device=xy.device).triu(1)
     close = close & al[:, :, None]
-    if not bool(close.any()):
-        keep = al
-    else:
-        keep = al
+    keep = al
+    if bool(close.any()):  # else nothing is suppressed
         for _ in range(c):
             new = al & ~(close & keep[:, :, None]).any(1)
             if torch.equal(new, keep):

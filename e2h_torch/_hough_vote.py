@@ -14,16 +14,19 @@ import torch
 import torch.nn.functional as F
 
 #: Number of vote samples (edge points x radii) scattered per chunk; bounds the
-#: temporary memory of the voting loop (about 40 bytes per sample: 5 MB). At
-#: 720p, batch 8, r 15-35, 1 << 17 took 11.3 ms/frame against 13.6 for 1 << 15
-#: (fewer operations; full resolution, ``e2h-torch bench --stages hough``) and
-#: the same at ``downsample`` 2 and 3.
+#: temporary memory of the voting loop (about 40 bytes per sample: 5 MB). Read
+#: at each call, so it can be varied from outside; at 720p, batch 8, r 15-35,
+#: 1 << 17 took 11.3 ms/frame against 13.6 for 1 << 15 at full resolution
+#: (fewer operations), the same at ``downsample`` 2 and 3: ``python -c "import
+#: e2h_torch._hough_vote as v; v.VOTE_CHUNK = 1 << 15; import e2h_torch.bench as
+#: b; b.main(['--stages', 'hough', '--batch', '8'])"`` against the default.
 VOTE_CHUNK = 1 << 17
 #: Downsampling factor of the vote accumulator for bands with
 #: ``r_lo >= ACC_FACTOR_MIN_RADIUS`` (see :func:`accumulator_factor`). From 5 px
 #: (6 before): tools/accuracy_hough.py gives the same RMSE to 4 digits, the tests
 #: of r 5.2-7.8 locate within 0.1 px, and ``downsample=3`` at r 15-35 (coarse
-#: r_lo = 5) runs about 9 % faster.
+#: r_lo = 5) runs about 9 % faster (read at each call: set it to 6 and run
+#: ``e2h-torch bench --stages hough`` as above to compare).
 ACC_FACTOR = 2
 ACC_FACTOR_MIN_RADIUS = 5.0
 

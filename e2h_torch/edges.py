@@ -100,10 +100,6 @@ def _replicate_edges(out: torch.Tensor, top: bool, bottom: bool) -> None:
     out[..., :, -1] = out[..., :, -2]
 
 
-def _radius(sigma: float, truncate: float = 3.0) -> int:
-    return max(1, int(math.ceil(truncate * sigma)))
-
-
 def gaussian_blur(input: torch.Tensor, sigma: float, truncate: float = 3.0) -> torch.Tensor:
     """Separable Gaussian smoothing with replicate border.
 

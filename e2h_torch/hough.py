@@ -275,8 +275,8 @@ def hough_circles_from_gradients(
     b, _, h, w = magnitude.shape
     if b == 0:
         return _empty(0, int(max_circles), dtype, magnitude.device)
-    prep = _prepare(magnitude.to(dtype), edges, gx.to(dtype), gy.to(dtype), float(strength_unit))
-    return _search(prep, b, h, w, r_min, r_max, int(max_circles),
+    pts = edge_points(magnitude.to(dtype), gx.to(dtype), gy.to(dtype), edges, unit=float(strength_unit))
+    return _search(pts, b, h, w, r_min, r_max, int(max_circles),
                    r_min if min_distance is None else float(min_distance), float(threshold), polarity, refine,
                    float(radius_step), float(candidate_fraction), None if edge_sigma is None else float(edge_sigma))
 
@@ -395,7 +395,7 @@ def hough_circles(
 def _hough_grey(grey: torch.Tensor, r_min: float, r_max: float, min_distance: float, max_circles: int,
                 threshold: float, polarity: str, low_threshold: float, high_threshold: float, sigma: float,
                 relative: bool, refine: str, radius_step: float, candidate_fraction: float,
-                skip_flat: bool, backend: str = "torch") -> HoughResult:
+                skip_flat: bool, backend: str) -> HoughResult:
     """:func:`hough_circles` at one resolution on (B >= 1, 1, H, W) float ``grey`` (unchecked)."""
     unit = unit_edge_strength(float(sigma))
     b, _, h, w = grey.shape
@@ -412,12 +412,12 @@ def _hough_grey(grey: torch.Tensor, r_min: float, r_max: float, min_distance: fl
         if pts is None:
             pts = dense_edge_points(part, float(low_threshold), float(high_threshold), float(sigma), relative, unit,
                                     backend)
-        parts.append(_Prepared(pts))
+        parts.append(pts)
         sizes.append(part.shape[0])
     del grey
-    prep = _merge(parts, h, w, sizes)
+    pts = _merge(parts, h, w, sizes)
     del parts
-    return _search(prep, b, h, w, r_min, r_max, max_circles, min_distance, threshold, polarity, refine,
+    return _search(pts, b, h, w, r_min, r_max, max_circles, min_distance, threshold, polarity, refine,
                    radius_step, candidate_fraction, sigma)
 
 
@@ -454,7 +454,7 @@ def _coarse_to_fine(input: torch.Tensor, f: int, r_min: float, r_max: float, min
     The input is downsampled (uint8 as uint8) and cropped before the grey
     conversion: only the small image and the crops become float."""
     # the coarse stage only finds and scores the circles: the wide fit rounds, no final fit (the fine stage
-    # fits again at full resolution; tools/accuracy_hough.py: the same RMSE, 10-15 % faster)
+    # fits again at full resolution; tools/accuracy_hough.py gives the same RMSE as with the final fit)
     coarse = _hough_grey(_grey(area_downsample(input, f)), r_min / f, r_max / f, min_distance / f, max_circles, threshold,
                          polarity, low_threshold, high_threshold, sigma, relative, "wide", radius_step,
                          candidate_fraction, skip_flat, backend)
@@ -520,31 +520,22 @@ def _empty(b: int, k: int, dtype: torch.dtype, device: torch.device) -> HoughRes
                        torch.zeros(b, k, dtype=torch.bool, device=device))
 
 
-class _Prepared(NamedTuple):
-    pts: EdgePoints  # sorted by flat pixel index (image, row, column)
-
-
-def _prepare(magnitude: torch.Tensor, edges: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor,
-             unit: float) -> _Prepared:
-    return _Prepared(edge_points(magnitude, gx, gy, edges, unit=unit))
-
-
-def _merge(parts: List[_Prepared], h: int, w: int, sizes: List[int]) -> _Prepared:
-    """Concatenate sub-batch preparations (image indices shifted)."""
+def _merge(parts: List[EdgePoints], h: int, w: int, sizes: List[int]) -> EdgePoints:
+    """Concatenate the edge points of sub-batches (image indices shifted; still sorted by flat pixel index)."""
     if len(parts) == 1:
         return parts[0]
     fields: List[List[torch.Tensor]] = [[] for _ in EdgePoints._fields]
     b0 = 0
     for p, nb in zip(parts, sizes):
         for i, name in enumerate(EdgePoints._fields):
-            t = getattr(p.pts, name)
+            t = getattr(p, name)
             if name == "batch":
                 t = t + b0
             elif name == "flat":
                 t = t + b0 * h * w
             fields[i].append(t)
         b0 += nb
-    return _Prepared(EdgePoints(*(torch.cat(f) for f in fields)))
+    return EdgePoints(*(torch.cat(f) for f in fields))
 
 
 def locate(pts: EdgePoints, h: int, w: int, c0: torch.Tensor, lo: float, hi: float, sign: float, coarse: bool,
@@ -577,12 +568,10 @@ def locate(pts: EdgePoints, h: int, w: int, c0: torch.Tensor, lo: float, hi: flo
     return c1, r1, score
 
 
-def _search(prep: _Prepared, b: int, h: int, w: int, r_min: float, r_max: float, k: int, min_distance: float,
+def _search(pts: EdgePoints, b: int, h: int, w: int, r_min: float, r_max: float, k: int, min_distance: float,
             threshold: float, polarity: str, refine: str, radius_step: float, candidate_fraction: float,
             edge_sigma: Optional[float]) -> HoughResult:
-    """Stages 1-6 on prepared edge points (see the module doc)."""
-    pts = prep.pts
-    del prep
+    """Stages 1-6 on edge points sorted by flat pixel index (see the module doc)."""
     dtype, dev = pts.x.dtype, pts.x.device
     signs, sign = _SIGNS[polarity]
     n_cand = max(4 * k, k + 16)

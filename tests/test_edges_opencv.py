@@ -214,3 +214,22 @@ def test_rgb_and_channels_last_input():
     b = hough_circles(rgb, (12, 25), max_circles=3, backend="torch")
     assert torch.equal(a.valid, b.valid) and int(a.valid.sum()) >= 2
     assert (a.circles - b.circles).abs().max() < 0.01
+
+
+def test_benchmark_frames_edge_masks_agree():
+    """The figure in the module doc: on the benchmark's frames at half resolution (the coarse image of
+    ``downsample=2``), the two backends' edge masks differ on under 0.2 % of the edge pixels."""
+    from e2h_torch._hough_refine import area_downsample
+    from e2h_torch.bench import make_frames
+    from e2h_torch.hough import _grey
+
+    frames = torch.from_numpy(make_frames(2)).permute(0, 3, 1, 2)
+    grey = _grey(area_downsample(_grey(frames).mul(255).round().to(torch.uint8), 2))
+    low, high = 50 / 2040, 100 / 2040
+    ref = torch_points(grey, low, high, 1.0)
+    got = opencv_edge_points(grey, low, high, _gaussian_taps(1.0), unit_edge_strength(1.0),
+                             gradient_scale(grey, low, high))
+    common, _, _ = _intersect(ref.flat, got.flat)
+    n_diff = ref.flat.numel() + got.flat.numel() - 2 * common.numel()
+    print(f"\n{n_diff} of {ref.flat.numel()} edge pixels differ")
+    assert ref.flat.numel() > 5000 and n_diff <= 0.002 * ref.flat.numel()
