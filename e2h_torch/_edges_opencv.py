@@ -56,19 +56,21 @@ def resolve(backend: str, x: torch.Tensor, relative: bool) -> str:
 
 
 def dense_edge_points(grey: torch.Tensor, low: float, high: float, sigma: float, relative: bool, unit: float,
-                      backend: str) -> EdgePoints:
+                      backend: str, subpixel: bool = True) -> EdgePoints:
     """Edge points of (B, 1, H, W) float ``grey`` by the torch ops or (``backend="opencv"``) OpenCV's.
 
-    Non-finite input raises ``ValueError`` on either path.
+    ``subpixel`` False: the points stay at their pixel centres (no
+    log-parabola offset). Non-finite input raises ``ValueError`` on either path.
     """
     if backend == "opencv":
         from .edges import _check_finite, _gaussian_taps
 
         _check_finite(grey)
         q = gradient_scale(grey, low, high)
-        return opencv_edge_points(grey.float(), low, high, _gaussian_taps(sigma) if sigma > 0 else None, unit, q)
+        return opencv_edge_points(grey.float(), low, high, _gaussian_taps(sigma) if sigma > 0 else None, unit, q,
+                                  subpixel=subpixel)
     mag, edges, gx, gy = get_edge_features(grey, low, high, sigma, relative, True)
-    return edge_points(mag, gx, gy, edges, unit=unit)
+    return edge_points(mag, gx, gy, edges, unit=unit, subpixel=subpixel)
 
 
 def gradient_scale(grey: torch.Tensor, low: float, high: float) -> float:
@@ -90,7 +92,7 @@ def gradient_scale(grey: torch.Tensor, low: float, high: float) -> float:
 
 
 def opencv_edge_points(grey: torch.Tensor, low: float, high: float, taps: Optional[List[float]], unit: float,
-                       q: float) -> EdgePoints:
+                       q: float, *, subpixel: bool = True) -> EdgePoints:
     """Sparse edge points of (B, 1, H, W) float32 CPU ``grey`` (finite; B >= 1).
 
     Args:
@@ -101,6 +103,7 @@ def opencv_edge_points(grey: torch.Tensor, low: float, high: float, taps: Option
         unit: the unit edge strength (weights are divided by it).
         q: the fixed-point scale (:func:`gradient_scale`), so that the
             thresholds and every Sobel sum fit in int16.
+        subpixel: False: no sub-pixel offsets (points at pixel centres).
 
     Returns:
         :class:`~e2h_torch._hough_vote.EdgePoints` sorted by flat pixel
@@ -139,4 +142,4 @@ def opencv_edge_points(grey: torch.Tensor, low: float, high: float, taps: Option
     flat = (batch * h + yi) * w + xi
     # positions, directions and weights from the float gradients (as the torch path's, up to float rounding)
     return points_at(None, torch.from_numpy(sx).view(-1), torch.from_numpy(sy).view(-1), flat, w, batch, flat, xi, yi,
-                     h, w, unit=unit, grad_scale=0.125)
+                     h, w, unit=unit, subpixel=subpixel, grad_scale=0.125)

@@ -94,7 +94,7 @@ def active_tiles_fraction(grey: torch.Tensor, low: float, tile: int = TILE) -> f
 
 
 def tiled_edge_points(grey: torch.Tensor, low: float, high: float, sigma: float, unit: float,
-                      tile: int = TILE) -> Optional[EdgePoints]:
+                      tile: int = TILE, subpixel: bool = True) -> Optional[EdgePoints]:
     """Edge points of (B, 1, H, W) ``grey``, as ``edge_points(*edge_features(grey, low, high, sigma))``.
 
     ``low``, ``high`` are absolute thresholds ([0, 1] image units; uint8 is
@@ -103,7 +103,7 @@ def tiled_edge_points(grey: torch.Tensor, low: float, high: float, sigma: float,
     or the image is smaller than a tile with its halo (the caller then runs
     the dense computation). One host synchronisation (the number of active
     tiles), plus those of hysteresis. Differentiable for float input, as the
-    dense path.
+    dense path. ``subpixel`` as for :func:`~e2h_torch._hough_vote.edge_points`.
 
     Each active tile is computed in a window of side ``tile + 2 * halo``
     around it, moved inside the image at its borders: the window's own border
@@ -166,4 +166,4 @@ def tiled_edge_points(grey: torch.Tensor, low: float, high: float, sigma: float,
     t = tile_id[batch, torch.div(yi, tile, rounding_mode="floor"), torch.div(xi, tile, rounding_mode="floor")]
     store = (t * s + (yi - wy[t])) * s + (xi - wx[t])
     return points_at(magnitude.reshape(-1), gx.reshape(-1), gy.reshape(-1), store, s, batch, flat, xi, yi, h, w,
-                     unit=unit)
+                     unit=unit, subpixel=subpixel)

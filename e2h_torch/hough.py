@@ -63,7 +63,8 @@ Algorithm
    peak may be 2-3 px off, for partial arcs or on clutter) the fit runs
    twice: first with bands 3, 2 px, then as above from its circle; the
    coarse stage of ``downsample > 1`` stops after the wide rounds (its
-   circles are fitted again at full resolution). ``refine="centroid"``
+   circles are fitted again at full resolution; it also skips the sub-pixel
+   step 1 and spaces its votes ``radius_step`` *accumulator* pixels apart). ``refine="centroid"``
    stops after steps 3 and 4 (on a full-resolution accumulator).
 6. *Score and selection.* ``score`` is an angular coverage: the final circle
    is cut into sectors of about 2 px of arc; each sector takes the largest
@@ -320,7 +321,7 @@ def hough_circles(
         sigma: Gaussian smoothing before the Sobel gradients, pixels.
         relative: see ``low_threshold``.
         refine: ``"fit"`` or ``"centroid"`` (see the module doc).
-        radius_step: vote radius spacing, <= 0.5 px.
+        radius_step: vote radius spacing, <= 0.5 px (see ``downsample``).
         candidate_fraction: see :func:`hough_circles_from_gradients`.
         skip_flat: compute the edges only on the 16 x 16 tiles whose
             neighbourhood's range of values can give a gradient above
@@ -335,8 +336,10 @@ def hough_circles(
             around it (radius window: the coarse radius +- ``1.5 *
             downsample`` px; the edge thresholds are the same). Validity
             comes from the coarse stage; centre, radius and score from the
-            fine one where it finds the circle (the coarse stage stops after
-            the wide fit rounds and the fine stage is always a least-squares
+            fine one where it finds the circle (the coarse stage only detects:
+            edge points at pixel centres, votes ``radius_step`` accumulator
+            pixels apart, i.e. 1 px of the downsampled image by default, and
+            the wide fit rounds; the fine stage is always a least-squares
             fit: ``refine`` has no effect). Several times faster on large
             frames, with the full-resolution precision; circles closer than
             a few pixels or below about 4 px of radius at the coarse scale are
@@ -396,8 +399,13 @@ def _hough_grey(grey: torch.Tensor, r_min: float, r_max: float, min_distance: fl
                 threshold: float, polarity: str, low_threshold: float, high_threshold: float, sigma: float,
                 relative: bool, refine: str, radius_step: float, candidate_fraction: float,
                 skip_flat: bool, backend: str) -> HoughResult:
-    """:func:`hough_circles` at one resolution on (B >= 1, 1, H, W) float ``grey`` (unchecked)."""
+    """:func:`hough_circles` at one resolution on (B >= 1, 1, H, W) float ``grey`` (unchecked).
+
+    ``refine="coarse"``: the coarse stage of ``downsample > 1`` (see :func:`_search`); its edge points
+    stay at their pixel centres (the fine stage localises the edges again at full resolution).
+    """
     unit = unit_edge_strength(float(sigma))
+    subpixel = refine != "coarse"
     b, _, h, w = grey.shape
     # edge features in sub-batches of <= EDGE_CHUNK_PIXELS pixels: their
     # temporaries dominate the peak memory; only the sparse edge points are kept
@@ -408,10 +416,11 @@ def _hough_grey(grey: torch.Tensor, r_min: float, r_max: float, min_distance: fl
         pts = None
         if skip_flat and not relative:
             _check_finite(part)  # the dense path checks inside edge_features
-            pts = tiled_edge_points(part, float(low_threshold), float(high_threshold), float(sigma), unit)
+            pts = tiled_edge_points(part, float(low_threshold), float(high_threshold), float(sigma), unit,
+                                    subpixel=subpixel)
         if pts is None:
             pts = dense_edge_points(part, float(low_threshold), float(high_threshold), float(sigma), relative, unit,
-                                    backend)
+                                    backend, subpixel)
         parts.append(pts)
         sizes.append(part.shape[0])
     del grey
@@ -453,10 +462,10 @@ def _coarse_to_fine(input: torch.Tensor, f: int, r_min: float, r_max: float, min
 
     The input is downsampled (uint8 as uint8) and cropped before the grey
     conversion: only the small image and the crops become float."""
-    # the coarse stage only finds and scores the circles: the wide fit rounds, no final fit (the fine stage
-    # fits again at full resolution; tools/accuracy_hough.py gives the same RMSE as with the final fit)
+    # the coarse stage only finds and scores the circles (refine="coarse", see _search); the fine stage
+    # localises the edges and fits again at full resolution
     coarse = _hough_grey(_grey(area_downsample(input, f)), r_min / f, r_max / f, min_distance / f, max_circles, threshold,
-                         polarity, low_threshold, high_threshold, sigma, relative, "wide", radius_step,
+                         polarity, low_threshold, high_threshold, sigma, relative, "coarse", radius_step,
                          candidate_fraction, skip_flat, backend)
     b, k = coarse.valid.shape
     valid = coarse.valid
@@ -546,7 +555,7 @@ def locate(pts: EdgePoints, h: int, w: int, c0: torch.Tensor, lo: float, hi: flo
     ``coarse``: ``c0`` is only good to about a pixel (a downsampled
     accumulator or a coarser image): two rounds of the fit with wide bands
     first. ``refine``: ``"fit"`` (then the final fit), ``"centroid"`` (no
-    fit) or ``"wide"`` (the wide rounds only: the coarse stage of
+    fit) or ``"coarse"`` (the wide rounds only: the coarse stage of
     ``downsample > 1``). ``r0`` (B, C): a known approximate radius, instead of
     the radial histogram's. Returns ``(centres (B, C, 2), radii (B, C), scores (B, C))``.
     """
@@ -571,15 +580,22 @@ def locate(pts: EdgePoints, h: int, w: int, c0: torch.Tensor, lo: float, hi: flo
 def _search(pts: EdgePoints, b: int, h: int, w: int, r_min: float, r_max: float, k: int, min_distance: float,
             threshold: float, polarity: str, refine: str, radius_step: float, candidate_fraction: float,
             edge_sigma: Optional[float]) -> HoughResult:
-    """Stages 1-6 on edge points sorted by flat pixel index (see the module doc)."""
+    """Stages 1-6 on edge points sorted by flat pixel index (see the module doc).
+
+    ``refine="coarse"`` is the coarse stage of ``downsample > 1``, which only finds and scores the circles
+    (the fine stage locates them again): its votes are spaced ``radius_step`` accumulator pixels apart
+    (``f * radius_step`` pixels of the downsampled image in a band with an accumulator downsampled by f:
+    half an accumulator pixel by default), and the fit stops after its wide rounds.
+    ``tools/accuracy_hough.py`` gives the same RMSE as with half-pixel votes and the final fit.
+    """
     dtype, dev = pts.x.dtype, pts.x.device
     signs, sign = _SIGNS[polarity]
     n_cand = max(4 * k, k + 16)
     n_keep = 2 * k + 8
     cs, rs, ss, oks = [], [], [], []
     for lo, hi in radius_bands(r_min, r_max):
-        radii = radius_samples(lo, hi, radius_step)
-        f = accumulator_factor(lo) if refine in ("fit", "wide") else 1
+        f = accumulator_factor(lo) if refine in ("fit", "coarse") else 1
+        radii = radius_samples(lo, hi, radius_step * f if refine == "coarse" else radius_step)
         acc = vote_centres(pts, b, h, w, radii, signs, factor=f)
         if f == 1:  # 3x3 box sums, local maxima over 5x5 (see accumulator_peaks)
             full, box, nms = min(3.0, (hi - lo) + 1.0), 3, 2

@@ -494,6 +494,36 @@ def test_downsample_behaviour_cases(f):
     assert not hough_circles(tex, (12, 20), downsample=f).valid.any()
 
 
+@pytest.mark.parametrize("backend", ["torch", "opencv"])
+def test_downsample_coarse_stage_votes_and_points(monkeypatch, backend):
+    """The coarse stage votes at half-accumulator-pixel spacing from points at pixel centres; full resolution
+    keeps half-pixel votes from sub-pixel points."""
+    import e2h_torch.hough as hough_mod
+
+    calls = []
+    real = hough_mod.vote_centres
+
+    def spy(pts, b, h, w, radii, signs, *, factor=1, chunk=None):
+        calls.append((h, factor, (radii[-1] - radii[0]) / (len(radii) - 1), bool((pts.offset == 0).all()),
+                      bool((pts.x == pts.x.round()).all() and (pts.y == pts.y.round()).all())))
+        return real(pts, b, h, w, radii, signs, factor=factor, chunk=chunk)
+
+    monkeypatch.setattr(hough_mod, "vote_centres", spy)
+    img = render(150, 150, [(70.37, 75.81, 30.0, 0.8)], texture=0.05)
+    for f in (1, 3):
+        calls.clear()
+        res = hough_circles(img, (20, 40), downsample=f, backend=backend)
+        assert len(calls) == 1 and bool(res.valid[0, 0])
+        h, factor, spacing, no_offset, integral = calls[0]
+        assert h == 150 // f and factor == 2
+        if f == 1:
+            assert spacing <= 0.5 and not no_offset and not integral
+        else:  # 20 / 3 .. 40 / 3 coarse px at <= 1 px (half an accumulator pixel)
+            assert 0.9 < spacing <= 1.0 and no_offset and integral
+        c = res.circles[0, 0]
+        assert math.hypot(float(c[0]) - 70.37, float(c[1]) - 75.81) < 0.05 and abs(float(c[2]) - 30.0) < 0.1
+
+
 def test_downsample_uint8_rgb_batch_consistency_and_nothing_found():
     a = render(120, 160, [(50.3, 60.6, 18.0, 0.9)], seed=1)
     b = render(120, 160, [], seed=2)
