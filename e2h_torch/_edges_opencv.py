@@ -57,18 +57,26 @@ def resolve(backend: str, x: torch.Tensor, relative: bool) -> str:
 
 def dense_edge_points(grey: torch.Tensor, low: float, high: float, sigma: float, relative: bool, unit: float,
                       backend: str, subpixel: bool = True) -> EdgePoints:
-    """Edge points of (B, 1, H, W) float ``grey`` by the torch ops or (``backend="opencv"``) OpenCV's.
+    """Edge points of (B, 1, H, W) float or uint8 ``grey`` by the torch ops or (``backend="opencv"``) OpenCV's.
 
-    ``subpixel`` False: the points stay at their pixel centres (no
-    log-parabola offset). Non-finite input raises ``ValueError`` on either path.
+    uint8 stands for its values / 255: OpenCV's kernels scale it themselves
+    (no float copy, and no finiteness or range pass); the torch ops get the
+    float image. ``subpixel`` False: the points stay at their pixel centres
+    (no log-parabola offset). Non-finite input raises ``ValueError`` on either path.
     """
     if backend == "opencv":
         from .edges import _check_finite, _gaussian_taps
 
-        _check_finite(grey)
+        if grey.dtype != torch.uint8:
+            _check_finite(grey)
+            grey = grey.float()
         q = gradient_scale(grey, low, high)
-        return opencv_edge_points(grey.float(), low, high, _gaussian_taps(sigma) if sigma > 0 else None, unit, q,
+        return opencv_edge_points(grey, low, high, _gaussian_taps(sigma) if sigma > 0 else None, unit, q,
                                   subpixel=subpixel)
+    if grey.dtype == torch.uint8:
+        from .colour import to_float_image
+
+        grey = to_float_image(grey)
     mag, edges, gx, gy = get_edge_features(grey, low, high, sigma, relative, True)
     return edge_points(mag, gx, gy, edges, unit=unit, subpixel=subpixel)
 
@@ -78,10 +86,14 @@ def gradient_scale(grey: torch.Tensor, low: float, high: float) -> float:
 
     The largest of at most 8000 with which every Sobel sum (at most 4 x the
     image's range) and the thresholds (a magnitude is a Sobel sum / 8) fit
-    in int16: 8000 for images in [0, 1] and thresholds up to 0.5.
+    in int16: 8000 for images in [0, 1] (uint8 included: its values / 255)
+    and thresholds up to 0.5.
     """
-    lo, hi = torch.aminmax(grey)
-    span = float(hi) - float(lo)
+    if grey.dtype == torch.uint8:
+        span = 1.0
+    else:
+        lo, hi = torch.aminmax(grey)
+        span = float(hi) - float(lo)
     q = _Q_MAX
     if span > 1.0:
         q = min(q, _INT16_SUM / (4.0 * span))
@@ -93,10 +105,11 @@ def gradient_scale(grey: torch.Tensor, low: float, high: float) -> float:
 
 def opencv_edge_points(grey: torch.Tensor, low: float, high: float, taps: Optional[List[float]], unit: float,
                        q: float, *, subpixel: bool = True) -> EdgePoints:
-    """Sparse edge points of (B, 1, H, W) float32 CPU ``grey`` (finite; B >= 1).
+    """Sparse edge points of (B, 1, H, W) float32 or uint8 CPU ``grey`` (finite; B >= 1).
 
     Args:
-        grey: the images, intensities on the scale of the thresholds.
+        grey: the images, intensities on the scale of the thresholds (uint8:
+            its values / 255, scaled inside the first kernel).
         low, high: hysteresis thresholds on the gradient magnitude (intensity
             per pixel).
         taps: the 1-D Gaussian kernel (None: no smoothing).
@@ -115,15 +128,19 @@ def opencv_edge_points(grey: torch.Tensor, low: float, high: float, taps: Option
     g = grey.detach().reshape(b, h, w).contiguous().numpy()
     sx = np.empty((b, h, w), np.float32)  # Sobel sums (8 x the derivative), float
     sy = np.empty((b, h, w), np.float32)
+    scale = 1.0 / 255.0 if grey.dtype == torch.uint8 else 1.0
     k = None if taps is None else np.asarray(taps, np.float32)
+    kx = None if k is None else k * np.float32(scale)
     # thresholds in int16 units: the magnitude is the Sobel sum / 8
     lo_c, hi_c = 8.0 * low * q, 8.0 * high * q
     found: List[np.ndarray] = []
     owners: List[int] = []
     for i in range(b):
-        src = g[i] if k is None else cv2.sepFilter2D(g[i], cv2.CV_32F, k, k, borderType=cv2.BORDER_REPLICATE)
-        cv2.Sobel(src, cv2.CV_32F, 1, 0, dst=sx[i], ksize=3, borderType=cv2.BORDER_REPLICATE)
-        cv2.Sobel(src, cv2.CV_32F, 0, 1, dst=sy[i], ksize=3, borderType=cv2.BORDER_REPLICATE)
+        # the blur (or, without one, the Sobel) also scales uint8 by 1 / 255
+        src, sc = (g[i], scale) if k is None else (cv2.sepFilter2D(g[i], cv2.CV_32F, kx, k,
+                                                                   borderType=cv2.BORDER_REPLICATE), 1.0)
+        cv2.Sobel(src, cv2.CV_32F, 1, 0, dst=sx[i], ksize=3, scale=sc, borderType=cv2.BORDER_REPLICATE)
+        cv2.Sobel(src, cv2.CV_32F, 0, 1, dst=sy[i], ksize=3, scale=sc, borderType=cv2.BORDER_REPLICATE)
         # the fixed-point copies cv2.Canny needs: round(q * sum), saturated (never reached: see gradient_scale)
         dx = cv2.multiply(sx[i], q, dtype=cv2.CV_16S)
         dy = cv2.multiply(sy[i], q, dtype=cv2.CV_16S)

@@ -22,16 +22,21 @@ def area_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
     ``floor((sum + f^2 // 2) / f^2)``, summed in int16/int32 (a quarter of the
     memory traffic of a float pool); float is differentiable. The sums run
     over rows first (``f`` row slices, contiguous), then over columns of the
-    ``f`` times smaller result; for uint8 on CPU with f = 2 it is
-    ``cv2.resize(INTER_AREA)``, which gives the same values (tested), several
-    times faster.
+    ``f`` times smaller result; for uint8 on CPU with f = 2 or an odd f it is
+    ``cv2.resize(INTER_AREA)`` image by image, which gives the same values
+    (tested), faster (f = 2: several times; odd f: its cache-sized steps).
     """
     if factor == 1:
         return x
     h, w = x.shape[-2:]
     x = x[..., : h - h % factor, : w - w % factor]
-    if factor == 2 and x.dtype == torch.uint8 and x.device.type == "cpu" and x.numel() > 0:
-        return _area_halve_opencv(x)
+    if (factor == 2 or factor % 2) and x.dtype == torch.uint8 and x.device.type == "cpu" and x.numel() > 0:
+        return _area_opencv(x, factor)
+    return _area_sums(x, factor)
+
+
+def _area_sums(x: torch.Tensor, factor: int) -> torch.Tensor:
+    """:func:`area_downsample` of (..., H, W), H and W multiples of ``factor``, by torch sums (any device)."""
     n = factor * factor
     if x.dtype == torch.uint8:
         acc_dtype = torch.int16 if 255 * n + n // 2 <= torch.iinfo(torch.int16).max else torch.int32
@@ -53,22 +58,27 @@ def area_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
     return acc.to(torch.float32).add_(0.5).mul_(1.0 / n).to(torch.uint8)
 
 
-def _area_halve_opencv(x: torch.Tensor) -> torch.Tensor:
-    """:func:`area_downsample` by 2 of uint8 CPU (..., H, W) with even H, W: ``cv2.resize(INTER_AREA)``.
+def _area_opencv(x: torch.Tensor, f: int) -> torch.Tensor:
+    """:func:`area_downsample` by ``f`` (2 or odd) of uint8 CPU (..., H, W), H and W multiples of ``f``:
+    ``cv2.resize(INTER_AREA)`` plane by plane.
 
     For an exact factor of 2 OpenCV averages each 2 x 2 block in integers,
-    ``(a + b + c + d + 2) >> 2``: the rounded-half-up mean of the torch path
-    (tested), several times faster (its SIMD path).
+    ``(a + b + c + d + 2) >> 2`` (its SIMD path); for another integer factor
+    it rounds ``sum * (1 / f^2)`` to the nearest integer in float. Both equal
+    the rounded-half-up mean of the torch path (tested): for odd ``f`` no
+    mean is a tie (``sum / f^2`` is at least ``1 / (2 f^2)`` from a half),
+    far above the float rounding; even ``f > 2`` has ties, rounded
+    differently, and takes the torch path.
     """
     import cv2  # local import: the torch path must not need OpenCV
 
     h, w = x.shape[-2:]
-    planes = x.reshape(-1, h, w)
-    out = torch.empty(planes.shape[0], h // 2, w // 2, dtype=torch.uint8)
-    src, dst = planes.numpy(), out.numpy()
-    for i in range(src.shape[0]):
-        cv2.resize(src[i], (w // 2, h // 2), dst=dst[i], interpolation=cv2.INTER_AREA)
-    return out.view(*x.shape[:-2], h // 2, w // 2)
+    planes = x.reshape(-1, h, w)  # the input view (rows and columns beyond a multiple cropped): strided rows
+    out = torch.empty(planes.shape[0], h // f, w // f, dtype=torch.uint8)
+    dst = out.numpy()
+    for i in range(planes.shape[0]):
+        cv2.resize(planes[i].numpy(), (w // f, h // f), dst=dst[i], interpolation=cv2.INTER_AREA)
+    return out.view(*x.shape[:-2], h // f, w // f)
 
 
 def to_full_resolution(circles: torch.Tensor, factor: int) -> torch.Tensor:
@@ -100,11 +110,18 @@ def crops(images: torch.Tensor, owner: torch.Tensor, centres: torch.Tensor, size
     iy = centres[:, 1].detach().round().long() - half
     ix = ix.clamp(0, max(0, w - size)) if w >= size else ix
     iy = iy.clamp(0, max(0, h - size)) if h >= size else iy
+    origins = torch.stack([ix, iy], dim=1).to(centres.dtype)
+    if pad == 0 and h >= size and w >= size and not images.requires_grad:
+        # every crop lies inside its image: windows of a sliding-window view, rows of ``size`` elements copied
+        st, sc, sh, sw = images.stride()
+        view = images.as_strided((t, c, h - size + 1, w - size + 1, size, size), (st, sc, sh, sw, sh, sw),
+                                 images.storage_offset())
+        return view[owner, :, iy, ix], origins
     ar = torch.arange(-pad, size + pad, device=images.device)
     xs = (ix[:, None] + ar).clamp(0, w - 1)  # (N, S)
     ys = (iy[:, None] + ar).clamp(0, h - 1)
     out = images[owner[:, None, None], :, ys[:, :, None], xs[:, None, :]]  # (N, S, S, C)
-    return out.permute(0, 3, 1, 2), torch.stack([ix, iy], dim=1).to(centres.dtype)
+    return out.permute(0, 3, 1, 2), origins
 
 
 def crop_size(coarse_radii: torch.Tensor, margin: float, sigma: float) -> Tuple[int, float, float]:
@@ -128,7 +145,8 @@ def refine_in_crops(crop: torch.Tensor, origin: torch.Tensor, coarse: torch.Tens
     is its score.
 
     Args:
-        crop: (N, 1, S, S) float grey (or evidence) crops.
+        crop: (N, 1, S, S) float grey (or evidence) crops; uint8 grey (its
+            values / 255) for the OpenCV backend.
         origin: (N, 2) the crops' top-left pixels (x0, y0) in the image.
         coarse: (N, 3) the coarse circles (x, y, r) in full-resolution pixels.
         window: (lo_r, hi_r) radii the fit may end in (about; +-1 px).

@@ -2,7 +2,9 @@
 
 Every case runs in this one process on the same 720x1280 frames (synthetic
 ceiling-camera frames, see ``e2h_torch.synthetic.fiducial_frame``); each
-figure is the median of ``--repeat`` timed calls after a warm-up call.
+figure is the median of ``--repeat`` timed calls after a warm-up call; the
+cases of a stage and batch size are timed in turns (one call of each per
+round), so that the ratios hold on a machine whose speed varies.
 Ratios are "ours / peer" in time (below 1 means faster than the peer).
 
     e2h-torch bench                               # all stages, batch 1 and 8
@@ -54,22 +56,29 @@ class Case:
     extra: Dict[str, float] = field(default_factory=dict)
 
 
-def timed(fn: Callable[[], object], repeat: int, device: torch.device) -> float:
-    """Median wall time of one call in ms (synchronising accelerators)."""
+def timed(fns: List[Callable[[], object]], repeat: int, device: torch.device) -> List[float]:
+    """Median wall time of one call of each of ``fns``, in ms (synchronising accelerators).
+
+    After one warm-up call each, the functions are timed in turns (one call
+    of each per round, ``repeat`` rounds), so that a slow spell of a shared
+    machine falls on all of them alike and the ratios between them hold.
+    """
 
     def sync() -> None:
         if device.type == "cuda":
             torch.cuda.synchronize()
 
-    fn()
-    sync()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
+    for fn in fns:
         fn()
         sync()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
+    times: List[List[float]] = [[] for _ in fns]
+    for _ in range(repeat):
+        for fn, t in zip(fns, times):
+            t0 = time.perf_counter()
+            fn()
+            sync()
+            t.append(time.perf_counter() - t0)
+    return [statistics.median(t) * 1e3 for t in times]
 
 
 #: Run-wide options of the benchmark (set by :func:`run`).
@@ -511,8 +520,10 @@ def run(args: argparse.Namespace, error: Callable[[str], None]) -> int:
     for b in batches:
         frames = make_frames(b)
         for s in stages:
-            for case in STAGES[s](frames, device):
-                case.ms_per_frame = timed(case.run, args.repeat, device) / (case.frames or b)
+            cases = list(STAGES[s](frames, device))
+            for case, ms in zip(cases, timed([c.run for c in cases], args.repeat, device)):
+                case.ms_per_frame = ms / (case.frames or b)
+            for case in cases:
                 if case.ours and not args.no_syncs:
                     case.extra["syncs_per_call"] = count_syncs(case.run)
                 if case.ours and args.memory and device.type == "cuda":

@@ -386,7 +386,7 @@ def hough_circles(
     if input.shape[0] == 0:
         dtype = input.dtype if input.dtype in (torch.float32, torch.float64) else torch.float32
         return _empty(0, int(max_circles), dtype, input.device)
-    grey = None if downsample > 1 else _grey(input)
+    grey = None if downsample > 1 else _edge_grey(input, backend, skip_flat)
     md = r_min if min_distance is None else float(min_distance)
     args = (int(max_circles), float(threshold), polarity, float(low_threshold), float(high_threshold), float(sigma),
             relative, refine, float(radius_step), float(candidate_fraction), skip_flat, backend)
@@ -399,7 +399,8 @@ def _hough_grey(grey: torch.Tensor, r_min: float, r_max: float, min_distance: fl
                 threshold: float, polarity: str, low_threshold: float, high_threshold: float, sigma: float,
                 relative: bool, refine: str, radius_step: float, candidate_fraction: float,
                 skip_flat: bool, backend: str) -> HoughResult:
-    """:func:`hough_circles` at one resolution on (B >= 1, 1, H, W) float ``grey`` (unchecked).
+    """:func:`hough_circles` at one resolution on (B >= 1, 1, H, W) float ``grey`` (uint8 for the OpenCV
+    backend without ``skip_flat``: see :func:`_edge_grey`; unchecked).
 
     ``refine="coarse"``: the coarse stage of ``downsample > 1`` (see :func:`_search`); its edge points
     stay at their pixel centres (the fine stage localises the edges again at full resolution).
@@ -454,6 +455,14 @@ def _grey(input: torch.Tensor) -> torch.Tensor:
     return grey.float() if grey.dtype in (torch.float16, torch.bfloat16) else grey
 
 
+def _edge_grey(input: torch.Tensor, backend: str, skip_flat: bool) -> torch.Tensor:
+    """The (B, 1, H, W) grey the edge points are computed from: uint8 grey as it is where only OpenCV's kernels
+    read it (they scale it by 1 / 255 themselves: no float copy), else :func:`_grey`."""
+    if backend == "opencv" and not skip_flat and input.dtype == torch.uint8 and input.shape[1] == 1:
+        return input
+    return _grey(input)
+
+
 def _coarse_to_fine(input: torch.Tensor, f: int, r_min: float, r_max: float, min_distance: float, max_circles: int,
                     threshold: float, polarity: str, low_threshold: float, high_threshold: float, sigma: float,
                     relative: bool, refine: str, radius_step: float, candidate_fraction: float,
@@ -464,7 +473,7 @@ def _coarse_to_fine(input: torch.Tensor, f: int, r_min: float, r_max: float, min
     conversion: only the small image and the crops become float."""
     # the coarse stage only finds and scores the circles (refine="coarse", see _search); the fine stage
     # localises the edges and fits again at full resolution
-    coarse = _hough_grey(_grey(area_downsample(input, f)), r_min / f, r_max / f, min_distance / f, max_circles, threshold,
+    coarse = _hough_grey(_edge_grey(area_downsample(input, f), backend, skip_flat), r_min / f, r_max / f, min_distance / f, max_circles, threshold,
                          polarity, low_threshold, high_threshold, sigma, relative, "coarse", radius_step,
                          candidate_fraction, skip_flat, backend)
     b, k = coarse.valid.shape
@@ -476,7 +485,7 @@ def _coarse_to_fine(input: torch.Tensor, f: int, r_min: float, r_max: float, min
         m = 1.5 * f  # the coarse circle is within a fraction of a coarse pixel
         size, lo_r, hi_r = crop_size(circles[idx, 2], m, sigma)
         crop, origin = crops(input, idx // k, circles[idx, :2], size)
-        crop = _grey(crop)
+        crop = _edge_grey(crop, backend, False)
         fine, fine_score, ok = refine_in_crops(crop, origin, circles[idx], (lo_r, hi_r), m, low_threshold,
                                                high_threshold, sigma, polarity, backend)
         circles = circles.clone()

@@ -150,12 +150,18 @@ def test_segmenter_bad_parameters():
         ColourSegmenter(red={"threshold": 0.2, "softness": 0.0})
 
 
+@pytest.mark.parametrize("path", ["auto", "torch sums"])
 @pytest.mark.parametrize("factor", [2, 3, 4, 5, 7])
 @pytest.mark.parametrize("shape,layout", [((2, 3, 13, 17), "contiguous"), ((1, 3, 70, 131), "channels_last"),
                                           ((3, 1, 64, 96), "contiguous")])
-def test_area_downsample_uint8_is_the_rounded_mean(factor, shape, layout):
-    # factor 2 on CPU runs cv2.resize(INTER_AREA), the others the torch sums: all against the loop
-    from e2h_torch._hough_refine import area_downsample as _area_downsample
+def test_area_downsample_uint8_is_the_rounded_mean(factor, shape, layout, path, monkeypatch):
+    # "auto": factors 2, 3, 5, 7 on CPU run cv2.resize(INTER_AREA), 4 the torch sums; "torch sums": all of
+    # them the torch path (as on other devices); all against the loop
+    import e2h_torch._hough_refine as refine
+
+    if path == "torch sums":
+        monkeypatch.setattr(refine, "_area_opencv", refine._area_sums)
+    _area_downsample = refine.area_downsample
 
     x = torch.randint(0, 256, shape, dtype=torch.uint8, generator=torch.Generator().manual_seed(factor))
     if layout == "channels_last":
@@ -173,6 +179,30 @@ def test_area_downsample_uint8_is_the_rounded_mean(factor, shape, layout):
     assert out.dtype == torch.uint8 and torch.equal(out.long(), ref)
     xf = x.double() / 255
     assert torch.allclose(_area_downsample(xf, factor), torch.nn.functional.avg_pool2d(xf[..., : h * factor, : w * factor], factor))
+
+
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
+def test_crops_are_the_image_slices(layout):
+    """Crops inside the image (the strided-view path), near its borders (moved inside) and, with autograd, the
+    gather path: all the plain slices at the returned origins."""
+    from e2h_torch._hough_refine import crops as _crops
+
+    frames = torch.randint(0, 256, (3, 3, 50, 64), dtype=torch.uint8, generator=torch.Generator().manual_seed(2))
+    if layout == "channels_last":
+        frames = frames.contiguous(memory_format=torch.channels_last)
+    owner = torch.tensor([0, 2, 1, 1, 2])
+    centres = torch.tensor([[10.4, 12.6], [63.0, 49.0], [30.2, 20.7], [0.0, 0.0], [40.5, 2.5]])
+    size = 21
+    got, origin = _crops(frames, owner, centres, size)
+    grad, origin2 = _crops(frames.double().requires_grad_(True), owner, centres, size)
+    assert got.shape == (5, 3, size, size) and torch.equal(origin, origin2)
+    for i in range(5):
+        x0, y0 = (int(v) for v in origin[i])
+        assert 0 <= x0 <= 64 - size and 0 <= y0 <= 50 - size
+        ref = frames[int(owner[i]), :, y0:y0 + size, x0:x0 + size]
+        assert torch.equal(got[i], ref) and torch.equal(grad[i].detach(), ref.double())
+    inside = (10.4, 12.6)  # far from the borders: centred on the rounded centre
+    assert tuple(int(v) for v in origin[0]) == (round(inside[0]) - size // 2, round(inside[1]) - size // 2)
 
 
 @pytest.mark.parametrize("centre", [(40.2, 30.7), (3.0, 2.0), (76.0, 55.0)])
