@@ -75,9 +75,9 @@ def _area_opencv(x: torch.Tensor, f: int) -> torch.Tensor:
     h, w = x.shape[-2:]
     planes = x.reshape(-1, h, w)  # the input view (rows and columns beyond a multiple cropped): strided rows
     out = torch.empty(planes.shape[0], h // f, w // f, dtype=torch.uint8)
-    dst = out.numpy()
-    for i in range(planes.shape[0]):
-        cv2.resize(planes[i].numpy(), (w // f, h // f), dst=dst[i], interpolation=cv2.INTER_AREA)
+    src, dst = planes.numpy(), out.numpy()
+    for i in range(src.shape[0]):
+        cv2.resize(src[i], (w // f, h // f), dst=dst[i], interpolation=cv2.INTER_AREA)
     return out.view(*x.shape[:-2], h // f, w // f)
 
 
