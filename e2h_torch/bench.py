@@ -4,7 +4,8 @@ Every case runs in this one process on the same 720x1280 frames (synthetic
 ceiling-camera frames, see ``e2h_torch.synthetic.fiducial_frame``); each
 figure is the median of ``--repeat`` timed calls after a warm-up call; the
 cases of a stage and batch size are timed in turns (one call of each per
-round), so that the ratios hold on a machine whose speed varies.
+round, in a seeded random order), so that the ratios hold on a machine whose
+speed varies.
 Ratios are "ours / peer" in time (below 1 means faster than the peer).
 
     e2h-torch bench                               # all stages, batch 1 and 8
@@ -60,9 +61,15 @@ def timed(fns: List[Callable[[], object]], repeat: int, device: torch.device) ->
     """Median wall time of one call of each of ``fns``, in ms (synchronising accelerators).
 
     After one warm-up call each, the functions are timed in turns (one call
-    of each per round, ``repeat`` rounds), so that a slow spell of a shared
-    machine falls on all of them alike and the ratios between them hold.
+    of each per round, ``repeat`` rounds, in a new random order each round:
+    seeded, so runs are repeatable), so that a slow spell of a shared machine
+    falls on all of them alike, no function always follows the same one (what
+    a call leaves behind, such as a warm cache or busy worker threads, lands
+    on each alike), and the ratios between them hold.
     """
+    import random
+
+    order = random.Random(0)
 
     def sync() -> None:
         if device.type == "cuda":
@@ -73,11 +80,11 @@ def timed(fns: List[Callable[[], object]], repeat: int, device: torch.device) ->
         sync()
     times: List[List[float]] = [[] for _ in fns]
     for _ in range(repeat):
-        for fn, t in zip(fns, times):
+        for i in order.sample(range(len(fns)), len(fns)):
             t0 = time.perf_counter()
-            fn()
+            fns[i]()
             sync()
-            t.append(time.perf_counter() - t0)
+            times[i].append(time.perf_counter() - t0)
     return [statistics.median(t) * 1e3 for t in times]
 
 
