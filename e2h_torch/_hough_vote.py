@@ -132,10 +132,10 @@ def points_at(mag: Optional[torch.Tensor], gxf: torch.Tensor, gyf: torch.Tensor,
     norm = _safe_norm(ax, ay)
     nx = ax / norm
     ny = ay / norm
-    horiz = ax.abs() >= ay.abs()
     xf = xi.to(dtype)
     yf = yi.to(dtype)
     if subpixel and store.numel() > 0:
+        horiz = ax.abs() >= ay.abs()
         # neighbours along x (horizontal case) or y; none across the border
         pos = torch.where(horiz, xi, yi)
         size = torch.where(horiz, torch.full_like(xi, w), torch.full_like(xi, h))
