@@ -24,7 +24,8 @@ def area_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
     over rows first (``f`` row slices, contiguous), then over columns of the
     ``f`` times smaller result; for uint8 on CPU with f = 2 or an odd f it is
     ``cv2.resize(INTER_AREA)`` image by image, which gives the same values
-    (tested), faster (f = 2: several times; odd f: its cache-sized steps).
+    (tested): several times faster for f = 2; for odd f about as fast at
+    batch 8 and faster on large batches (one image at a time stays in cache).
     """
     if factor == 1:
         return x

@@ -64,8 +64,9 @@ Algorithm
    twice: first with bands 3, 2 px, then as above from its circle; the
    coarse stage of ``downsample > 1`` stops after the wide rounds (its
    circles are fitted again at full resolution; it also skips the sub-pixel
-   step 1 and spaces its votes ``radius_step`` *accumulator* pixels apart). ``refine="centroid"``
-   stops after steps 3 and 4 (on a full-resolution accumulator).
+   step 1 and spaces its votes ``radius_step`` *accumulator* pixels apart).
+   ``refine="centroid"`` stops after steps 3 and 4 (on a full-resolution
+   accumulator).
 6. *Score and selection.* ``score`` is an angular coverage: the final circle
    is cut into sectors of about 2 px of arc; each sector takes the largest
    edge strength among the direction-consistent edge points within 1 px of
@@ -470,12 +471,13 @@ def _coarse_to_fine(input: torch.Tensor, f: int, r_min: float, r_max: float, min
     """``hough_circles(..., downsample=f)``: detect on the area-averaged image, locate in full-resolution crops.
 
     The input is downsampled (uint8 as uint8) and cropped before the grey
-    conversion: only the small image and the crops become float."""
+    conversion: only the small image and the crops are converted (uint8 grey
+    not at all for OpenCV's kernels)."""
     # the coarse stage only finds and scores the circles (refine="coarse", see _search); the fine stage
     # localises the edges and fits again at full resolution
-    coarse = _hough_grey(_edge_grey(area_downsample(input, f), backend, skip_flat), r_min / f, r_max / f, min_distance / f, max_circles, threshold,
-                         polarity, low_threshold, high_threshold, sigma, relative, "coarse", radius_step,
-                         candidate_fraction, skip_flat, backend)
+    coarse = _hough_grey(_edge_grey(area_downsample(input, f), backend, skip_flat), r_min / f, r_max / f,
+                         min_distance / f, max_circles, threshold, polarity, low_threshold, high_threshold, sigma,
+                         relative, "coarse", radius_step, candidate_fraction, skip_flat, backend)
     b, k = coarse.valid.shape
     valid = coarse.valid
     circles = to_full_resolution(coarse.circles, f).reshape(b * k, 3)
