@@ -65,10 +65,26 @@ def test_sorted_by_pixel_and_uint8_scale():
     xf = x8.float() / 255
     got = opencv_edge_points(xf, 0.02, 0.05, _gaussian_taps(1.0), 1.0, gradient_scale(xf, 0.02, 0.05))
     assert bool((got.flat[1:] > got.flat[:-1]).all())
-    # uint8 input of hough_circles is scaled to [0, 1] first: the same circles either way
-    a = hough_circles(x8, (12, 25), backend="opencv")
-    b = hough_circles(xf, (12, 25), backend="opencv")
-    assert torch.equal(a.valid, b.valid) and torch.allclose(a.circles, b.circles, atol=1e-5)
+    # uint8 grey goes to the kernels as it is (scaled by 1/255 in the first one): the points of its float image
+    for sigma, taps in ((1.0, _gaussian_taps(1.0)), (0.0, None)):
+        p8 = opencv_edge_points(x8, 0.02, 0.05, taps, 1.0, gradient_scale(x8, 0.02, 0.05))
+        pf = opencv_edge_points(xf, 0.02, 0.05, taps, 1.0, gradient_scale(xf, 0.02, 0.05))
+        assert torch.equal(p8.flat, pf.flat), sigma
+        for name, a, b in zip(p8._fields, p8, pf):
+            if name in ("x", "y", "offset"):
+                # the sub-pixel vertex of a log-parabola amplifies float rounding (up to 1e-4 px here), and flips
+                # from -0.5 to +0.5 where the two neighbours tie exactly (sigma = 0 on integer images): a few
+                # points in a thousand
+                off = ((a.double() - b.double()).abs() > 1e-3).sum().item()
+                assert off <= 0.005 * a.numel(), (sigma, name, off)
+            else:
+                assert torch.allclose(a.double(), b.double(), rtol=1e-5, atol=1e-5), (sigma, name)
+    # and the same circles, at full resolution and coarse-to-fine
+    for f in (1, 2):
+        a = hough_circles(x8, (12, 25), backend="opencv", downsample=f)
+        b = hough_circles(xf, (12, 25), backend="opencv", downsample=f)
+        assert bool(a.valid.any()) and torch.equal(a.valid, b.valid)
+        assert torch.allclose(a.circles, b.circles, atol=1e-4) and torch.allclose(a.score, b.score, atol=1e-5)
 
 
 def test_wide_range_images_use_a_smaller_scale():
