@@ -37,7 +37,7 @@ DEFAULTS: Dict[str, Dict[str, Any]] = {
         # Disk radius range in pixels at full resolution.
         "radius_range": [15.0, 35.0],
         "coarse_to_fine": True,
-        "downsample": 2,
+        "downsample": 3,
         # Minimum score (about the visible fraction of the perimeter) of a found disk.
         "min_score": 0.45,
         "refine_on": "luma",
