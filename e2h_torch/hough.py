@@ -335,13 +335,14 @@ def hough_circles(
             area-averaged by this factor (radii, ``min_distance`` scaled), and
             each circle it finds is located again at full resolution in a crop
             around it (radius window: the coarse radius +- ``1.5 *
-            downsample`` px; the edge thresholds are the same). Validity
-            comes from the coarse stage; centre, radius and score from the
-            fine one where it finds the circle (the coarse stage only detects:
-            edge points at pixel centres, votes ``radius_step`` accumulator
-            pixels apart, i.e. 1 px of the downsampled image by default, and
-            the wide fit rounds; the fine stage is always a least-squares
-            fit: ``refine`` has no effect). Several times faster on large
+            downsample`` px; the edge thresholds are the same). Centre,
+            radius and score come from the fine stage where it finds the
+            circle, else from the coarse one; a circle the coarse stage found
+            is kept if that final score reaches ``threshold`` (the coarse
+            stage only detects: edge points at pixel centres, votes
+            ``radius_step`` accumulator pixels apart, i.e. 1 px of the
+            downsampled image by default, and the wide fit rounds; the fine
+            stage is always a least-squares fit: ``refine`` has no effect). Several times faster on large
             frames, with the full-resolution precision; circles closer than
             a few pixels or below about 4 px of radius at the coarse scale are
             not separated. ``r_min / downsample`` must be >= 4; absolute
@@ -494,6 +495,9 @@ def _coarse_to_fine(input: torch.Tensor, f: int, r_min: float, r_max: float, min
         circles[idx] = fine
         score = score.clone()
         score[idx] = torch.where(ok, fine_score, score[idx])
+        # a circle stays valid only if its final score (the fine one where the fine stage found it) reaches the
+        # threshold: clutter that scores just above it at the coarse scale falls below it at full resolution
+        valid = valid & (score.detach() >= threshold).view(b, k)
     circles = torch.where(valid.reshape(-1, 1), circles, torch.zeros_like(circles)).view(b, k, 3)
     score = torch.where(valid.reshape(-1), score, torch.zeros_like(score)).view(b, k)
     # sorted by the final score, valid rows first

@@ -524,6 +524,30 @@ def test_downsample_coarse_stage_votes_and_points(monkeypatch, backend):
         assert math.hypot(float(c[0]) - 70.37, float(c[1]) - 75.81) < 0.05 and abs(float(c[2]) - 30.0) < 0.1
 
 
+def test_downsample_clutter_no_more_circles_than_full_resolution():
+    """On the speed scene of tools/accuracy_hough.py (texture, rectangles, lines, noise, 4 disks per frame), the
+    coarse-to-fine result keeps only circles whose final score reaches the threshold: the circles full resolution
+    finds, and at most one more (clutter that scores above the threshold at the coarse scale only used to stay)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "accuracy_hough.py"
+    spec = importlib.util.spec_from_file_location("accuracy_hough", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    x = torch.from_numpy(tool.make_frames(4))[:, None]
+    full = hough_circles(x, (15, 35), max_circles=8, **tool.SPEED_EDGE)
+    for f in (2, 3):
+        res = hough_circles(x, (15, 35), max_circles=8, downsample=f, **tool.SPEED_EDGE)
+        assert bool((res.score[res.valid] >= 0.2).all()) and bool((res.score[~res.valid] == 0).all())
+        extra = missing = 0
+        for i in range(x.shape[0]):
+            a, b = found(full, i), found(res, i)
+            extra += sum(match(a, p[0], p[1], tol=3.0) is None for p in b)
+            missing += sum(match(b, p[0], p[1], tol=3.0) is None for p in a)
+        assert missing == 0 and extra <= 1, (f, missing, extra)
+
+
 def test_downsample_uint8_rgb_batch_consistency_and_nothing_found():
     a = render(120, 160, [(50.3, 60.6, 18.0, 0.9)], seed=1)
     b = render(120, 160, [], seed=2)

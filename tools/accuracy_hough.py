@@ -36,9 +36,11 @@ Gaussian of about 1 px, as this project's default ``sigma=1.0``):
 
 Speed (``--speed``): 720x1280 frames with 4 circles (r 15-35) on texture with
 rectangles, lines and noise; radius range 15-35; ms per frame (best of
-``--repeat``), this project on batches of 8 (under ``torch.inference_mode``),
-OpenCV and scikit-image per frame; peak extra memory from ``ru_maxrss`` in a
-fresh subprocess per method (after imports and frame creation), per frame.
+``--repeat``), this project on batches of 8 (under ``torch.inference_mode``;
+full resolution, ``downsample=2`` and ``3``), OpenCV and scikit-image per
+frame; peak extra memory from ``ru_maxrss`` in a fresh subprocess per method
+(after imports and frame creation), per frame; the circles found, those
+within 3 px (centre and radius) of a drawn disk, and the false ones.
 For speed, this project gets the edge thresholds OpenCV's ``HOUGH_GRADIENT``
 uses internally: ``param1=100`` means ``Canny(50, 100)`` with the 3x3 Sobel
 (gain 8) on 0..255 grey levels, i.e. gradient magnitudes of 50 / (8 * 255) and
@@ -199,8 +201,12 @@ def accuracy(n: int, seed: int) -> None:
 # --------------------------------------------------------------------------- speed
 
 
-def make_frames(n: int, seed: int = 0, h: int = 720, w: int = 1280) -> np.ndarray:
-    """uint8 (n, H, W) frames: texture, 30 rectangles, 20 lines, 4 circles r 15-35, noise."""
+def make_frames(n: int, seed: int = 0, h: int = 720, w: int = 1280,
+                disks: Optional[List[List[Tuple[float, float, float]]]] = None) -> np.ndarray:
+    """uint8 (n, H, W) frames: texture, 30 rectangles, 20 lines, 4 circles r 15-35, noise.
+
+    ``disks``: if given, each frame's disks (x, y, r) are appended to it (a
+    later disk may cover part of an earlier one)."""
     import cv2
 
     out = []
@@ -216,9 +222,13 @@ def make_frames(n: int, seed: int = 0, h: int = 720, w: int = 1280) -> np.ndarra
             p = rng.integers(0, [w, h], size=(2, 2))
             cv2.line(img, tuple(int(v) for v in p[0]), tuple(int(v) for v in p[1]), float(rng.uniform(0, 255)),
                      int(rng.integers(1, 4)), cv2.LINE_AA)
+        drawn = []
         for _ in range(4):
-            cv2.circle(img, (int(rng.integers(50, w - 50)), int(rng.integers(50, h - 50))), int(rng.integers(15, 36)),
-                       float(rng.choice([20.0, 235.0])), -1, cv2.LINE_AA)
+            centre, r = (int(rng.integers(50, w - 50)), int(rng.integers(50, h - 50))), int(rng.integers(15, 36))
+            cv2.circle(img, centre, r, float(rng.choice([20.0, 235.0])), -1, cv2.LINE_AA)
+            drawn.append((float(centre[0]), float(centre[1]), float(r)))
+        if disks is not None:
+            disks.append(drawn)
         out.append(np.clip(img + rng.normal(0, 5, img.shape), 0, 255).astype(np.uint8))
     return np.stack(out)
 
@@ -230,41 +240,48 @@ def _speed_worker(method: str, repeat: int, threads: int) -> None:
 
     torch.set_num_threads(threads)
     cv2.setNumThreads(threads)
-    frames = make_frames(8)
+    truth: List[List[Tuple[float, float, float]]] = []
+    frames = make_frames(8, disks=truth)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
     if method.startswith("e2h_torch"):
         from e2h_torch.hough import hough_circles
 
         x = torch.from_numpy(frames)[:, None]
-        f = 2 if method.endswith("downsample=2") else 1
+        f = int(method.rsplit("=", 1)[1]) if "downsample=" in method else 1
 
-        def run() -> int:
+        def run() -> List[List[Tuple[float, float, float]]]:
             with torch.inference_mode():
-                return int(hough_circles(x, (15, 35), max_circles=8, downsample=f, **SPEED_EDGE).valid.sum())
+                res = hough_circles(x, (15, 35), max_circles=8, downsample=f, **SPEED_EDGE)
+            return [res.circles[i][res.valid[i]].tolist() for i in range(res.circles.shape[0])]
         per = 8
     elif method.startswith("cv2"):
         alt = method.endswith("ALT")
 
-        def run() -> int:
-            k = 0
+        def run() -> List[List[Tuple[float, float, float]]]:
+            out = []
             for f in frames:
                 c = cv2_gradient_frame(f, alt)
-                k += 0 if c is None else len(c[0])
-            return k
+                out.append([] if c is None else c[0].tolist())
+            return out
         per = 8
     else:
-        def run() -> int:
-            return len(skimage_frame(frames[0]))
+        def run() -> List[List[Tuple[float, float, float]]]:
+            return [skimage_frame(frames[0])]
         per = 1
     best = math.inf
-    found = 0
+    found: List[List[Tuple[float, float, float]]] = []
     for _ in range(repeat):
         t = time.perf_counter()
         found = run()
         best = min(best, time.perf_counter() - t)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps({"method": method, "ms_per_frame": 1000 * best / per, "found": found,
-                      "frames": per, "extra_mb_per_frame": (peak - base) / 1024 / per}))
+    # a detection is true if its centre and radius are within 3 px of a drawn disk's
+    true = sum(any(math.hypot(x - a, y - b) <= 3 and abs(r - c) <= 3 for a, b, c in disks)
+               for rows, disks in zip(found, truth) for x, y, r in rows)
+    n = sum(len(rows) for rows in found)
+    print(json.dumps({"method": method, "ms_per_frame": 1000 * best / per, "found": n, "true": true,
+                      "disks": sum(len(d) for d in truth[:per]), "frames": per,
+                      "extra_mb_per_frame": (peak - base) / 1024 / per}))
 
 
 def cv2_gradient_frame(f: np.ndarray, alt: bool):
@@ -282,20 +299,25 @@ def skimage_frame(f: np.ndarray):
 
     e = canny(f.astype(np.float64) / 255.0, sigma=1.0, low_threshold=0.05, high_threshold=0.1)
     radii = np.arange(15, 36)
-    return hough_circle_peaks(hough_circle(e, radii), radii, total_num_peaks=8)[0]
+    _, cx, cy, r = hough_circle_peaks(hough_circle(e, radii), radii, total_num_peaks=8)
+    return [(float(a), float(b), float(c)) for a, b, c in zip(cx, cy, r)]
 
 
 def speed(repeat: int, threads: int) -> None:
     results = []
-    for method in ("e2h_torch", "e2h_torch downsample=2", "cv2 HOUGH_GRADIENT", "cv2 HOUGH_GRADIENT_ALT", "skimage"):
+    for method in ("e2h_torch", "e2h_torch downsample=2", "e2h_torch downsample=3", "cv2 HOUGH_GRADIENT",
+                   "cv2 HOUGH_GRADIENT_ALT", "skimage"):
         out = subprocess.run([sys.executable, os.path.abspath(__file__), "--worker", method, "--repeat",
                               str(repeat if method != "skimage" else 1), "--threads", str(threads)],
                              capture_output=True, text=True, check=True)
         results.append(json.loads(out.stdout.strip().splitlines()[-1]))
     print(f"\nSpeed on 720x1280 uint8 frames, radius 15-35, {threads} thread(s), best of {repeat}")
-    print(f"{'method':<24} {'ms/frame':>10} {'extra MB/frame':>15} {'circles':>8} {'batch':>6}")
+    print(f"{'method':<24} {'ms/frame':>10} {'extra MB/frame':>15} {'circles':>8} {'true':>9} {'false':>6} {'batch':>6}")
     for r in results:
-        print(f"{r['method']:<24} {r['ms_per_frame']:>10.1f} {r['extra_mb_per_frame']:>15.1f} {r['found']:>8} {r['frames']:>6}")
+        true = f"{r['true']}/{r['disks']}"
+        print(f"{r['method']:<24} {r['ms_per_frame']:>10.1f} {r['extra_mb_per_frame']:>15.1f} {r['found']:>8} "
+              f"{true:>9} {r['found'] - r['true']:>6} {r['frames']:>6}")
+    print("true: detections within 3 px (centre and radius) of a drawn disk, of the disks drawn; false: the others")
     mine = results[0]
     print("Ratios (method / e2h_torch): time per frame, extra memory per frame")
     for r in results[1:]:
