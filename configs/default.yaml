@@ -24,7 +24,7 @@ colour:
 fiducial:
   radius_range: [15.0, 35.0]   # disk radius in px at full resolution
   coarse_to_fine: true         # detect downsampled, refine in full-resolution crops
-  downsample: 3                # keep radius_range[0] / downsample >= 5 px (2 for disks under 15 px)
+  downsample: 3                # measured with this radius_range; keep radius_range[0] / downsample >= 5 px
   min_score: 0.45              # about the visible fraction of the perimeter (~40% of the disk visible)
   refine_on: luma              # luma or colour: the image the sub-pixel fit uses
   fine_radius_margin: 3.0      # px: the fine fit is accepted this close to the coarse centre and radius

@@ -275,17 +275,15 @@ def hough_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
     # Canny has no blur), this project smooths with sigma = 1: "cv2 blur+GRADIENT" is the pipeline from the
     # same raw grey input (GaussianBlur sigma 1, then HoughCircles), "cv2 GRADIENT" times HoughCircles alone
     # on the pre-blurred frames.
+    from e2h_torch.peers import cv2_hough_circles
+
     blurred = [cv2.GaussianBlur(g, (0, 0), 1.0) for g in grey]
-
-    def gradient(g: np.ndarray) -> object:
-        return cv2.HoughCircles(g, cv2.HOUGH_GRADIENT, 1, 15, param1=100, param2=15, minRadius=15, maxRadius=35)
-
     cases += [
-        Case("hough", "cv2 blur+GRADIENT", False, b, lambda: [gradient(cv2.GaussianBlur(g, (0, 0), 1.0)) for g in grey]),
-        Case("hough", "cv2 GRADIENT (pre-blurred)", False, b, lambda: [gradient(g) for g in blurred]),
-        Case("hough", "cv2 GRADIENT_ALT (pre-blurred)", False, b, lambda: [cv2.HoughCircles(
-            g, cv2.HOUGH_GRADIENT_ALT, 1.5, 15, param1=300, param2=0.8, minRadius=15, maxRadius=35)
-            for g in blurred]),
+        Case("hough", "cv2 blur+GRADIENT", False, b,
+             lambda: [cv2_hough_circles(cv2.GaussianBlur(g, (0, 0), 1.0), 15, 35) for g in grey]),
+        Case("hough", "cv2 GRADIENT (pre-blurred)", False, b, lambda: [cv2_hough_circles(g, 15, 35) for g in blurred]),
+        Case("hough", "cv2 GRADIENT_ALT (pre-blurred)", False, b,
+             lambda: [cv2_hough_circles(g, 15, 35, alt=True) for g in blurred]),
     ]
     if b == 1:
         def skimage_run():

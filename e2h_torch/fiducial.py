@@ -113,9 +113,10 @@ class FiducialDetector(nn.Module):
         kernel_size: hybrid median window (odd >= 3), or 0 for no filter.
         coarse_to_fine: detect on a downsampled frame, refine in full-resolution crops.
         downsample: the coarse stage's factor (integer >= 1). The default 3
-            keeps the coarse radii of the default ``radius_range`` >= 5 px
-            (``tools/accuracy_tracker.py``: the same centre RMSE to 4 digits
-            as 2, 30 % more frames per second); for disks under 15 px use 2.
+            was measured with the default ``radius_range`` (coarse radii from
+            5 px; ``tools/accuracy_tracker.py``: the same centre RMSE to 4
+            digits as 2, 124-143 against 84-111 frames per second); for
+            smaller disks keep ``r_min / downsample`` at 5 px or more.
         min_score: minimum Hough score of a disk (about the visible fraction
             of its perimeter); below it the disk is reported missing.
         refine_on: ``"luma"`` or ``"colour"`` (which image the fine circle fit uses).

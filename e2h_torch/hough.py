@@ -342,8 +342,9 @@ def hough_circles(
             stage only detects: edge points at pixel centres, votes
             ``radius_step`` accumulator pixels apart, i.e. 1 px of the
             downsampled image by default, and the wide fit rounds; the fine
-            stage is always a least-squares fit: ``refine`` has no effect). Several times faster on large
-            frames, with the full-resolution precision; circles closer than
+            stage is always a least-squares fit: ``refine`` has no effect).
+            Several times faster on large frames, with the full-resolution
+            precision; circles closer than
             a few pixels or below about 4 px of radius at the coarse scale are
             not separated. ``r_min / downsample`` must be >= 4; absolute
             thresholds only.
@@ -624,10 +625,12 @@ def _search(pts: EdgePoints, b: int, h: int, w: int, r_min: float, r_max: float,
         keep = greedy_min_distance(c0, sc, alive, max(0.0, min_distance - 2.0))
         top_s, top = torch.topk(torch.where(keep, sc, torch.full_like(sc, -1.0)), min(n_keep, sc.shape[1]), dim=1)
         alive = top_s > 0
-        # the live candidates come first (sorted by score): the others are never valid, so only as many columns
-        # as the image with the most live ones are located (one host synchronisation)
-        n_live = max(1, int(alive.sum(1).max())) if alive.numel() else 1
-        top, alive = top[:, :n_live], alive[:, :n_live]
+        if dev.type == "cpu":
+            # the live candidates come first (sorted by score): the others are never valid, so only as many
+            # columns as the image with the most live ones are located (a host synchronisation: free on CPU,
+            # a stall on an accelerator, where the padded columns cost less)
+            n_live = max(1, int(alive.sum(1).max())) if alive.numel() else 1
+            top, alive = top[:, :n_live], alive[:, :n_live]
         c0 = torch.gather(c0, 1, top[..., None].expand(-1, -1, 2))
         c1, r1, score = locate(pts, h, w, c0, lo, hi, sign, f > 1, refine, edge_sigma)
         ok = alive & (score >= threshold) & (r1 >= lo - 1.0) & (r1 <= hi + 1.0)

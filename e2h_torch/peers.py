@@ -10,6 +10,9 @@
 
 Input: (T, H, W, 3) uint8 RGB frames (numpy). Output: (T, 2, 2) centres
 (x, y) of (red, blue), NaN where not found.
+
+- :func:`cv2_hough_circles`: ``cv2.HoughCircles`` alone, with the parameters
+  the circle benchmarks give it, on one grey image.
 """
 from __future__ import annotations
 
@@ -19,7 +22,7 @@ from typing import Tuple
 import cv2
 import numpy as np
 
-__all__ = ["hsv_masks", "cv2_hough", "cv2_moments"]
+__all__ = ["hsv_masks", "cv2_hough", "cv2_moments", "cv2_hough_circles"]
 
 
 def hsv_masks(bgr: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
@@ -58,3 +61,20 @@ def cv2_moments(frames: np.ndarray, r_min: float, r_max: float) -> np.ndarray:
             if m["m00"] >= min_area:
                 out[i, k] = (m["m10"] / m["m00"], m["m01"] / m["m00"])
     return out
+
+
+def cv2_hough_circles(grey: np.ndarray, r_min: float, r_max: float, alt: bool = False) -> object:
+    """``cv2.HoughCircles`` on a (H, W) uint8 grey image (smoothed by the caller), as the benchmarks call it.
+
+    ``HOUGH_GRADIENT``: ``dp=1``, ``minDist=r_min``, ``param1=100`` (Canny
+    50 / 100), ``param2=15`` (a low accumulator threshold, so that faint
+    circles are found). ``alt``: ``HOUGH_GRADIENT_ALT``, ``dp=1.5``,
+    ``param1=300``, ``param2=0.8`` (OpenCV's recommended 0.9 relaxed for
+    noise). Radii ``floor(r_min)`` to ``ceil(r_max)``. Returns OpenCV's
+    (1, N, 3) array of (x, y, r), or None.
+    """
+    lo, hi, dist = int(math.floor(r_min)), int(math.ceil(r_max)), max(1.0, r_min)
+    if alt:
+        return cv2.HoughCircles(grey, cv2.HOUGH_GRADIENT_ALT, 1.5, dist, param1=300, param2=0.8, minRadius=lo,
+                                maxRadius=hi)
+    return cv2.HoughCircles(grey, cv2.HOUGH_GRADIENT, 1, dist, param1=100, param2=15, minRadius=lo, maxRadius=hi)

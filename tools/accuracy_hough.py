@@ -129,13 +129,9 @@ def ours(img: np.ndarray, lo: float, hi: float, downsample: int = 1) -> Optional
 def cv2_gradient(img: np.ndarray, lo: float, hi: float, alt: bool = False) -> Optional[Tuple[float, float, float]]:
     import cv2
 
-    b = cv2.GaussianBlur(img, (0, 0), 1.0)
-    if alt:
-        c = cv2.HoughCircles(b, cv2.HOUGH_GRADIENT_ALT, 1.5, max(1.0, lo), param1=300, param2=0.8,
-                             minRadius=int(math.floor(lo)), maxRadius=int(math.ceil(hi)))
-    else:
-        c = cv2.HoughCircles(b, cv2.HOUGH_GRADIENT, 1, max(1.0, lo), param1=100, param2=15,
-                             minRadius=int(math.floor(lo)), maxRadius=int(math.ceil(hi)))
+    from e2h_torch.peers import cv2_hough_circles
+
+    c = cv2_hough_circles(cv2.GaussianBlur(img, (0, 0), 1.0), lo, hi, alt)
     if c is None or len(c[0]) == 0:
         return None
     x, y, r = c[0][0][:3]
@@ -287,10 +283,9 @@ def _speed_worker(method: str, repeat: int, threads: int) -> None:
 def cv2_gradient_frame(f: np.ndarray, alt: bool):
     import cv2
 
-    b = cv2.GaussianBlur(f, (0, 0), 1.0)
-    if alt:
-        return cv2.HoughCircles(b, cv2.HOUGH_GRADIENT_ALT, 1.5, 15, param1=300, param2=0.8, minRadius=15, maxRadius=35)
-    return cv2.HoughCircles(b, cv2.HOUGH_GRADIENT, 1, 15, param1=100, param2=15, minRadius=15, maxRadius=35)
+    from e2h_torch.peers import cv2_hough_circles
+
+    return cv2_hough_circles(cv2.GaussianBlur(f, (0, 0), 1.0), 15, 35, alt)
 
 
 def skimage_frame(f: np.ndarray):
