@@ -15,14 +15,17 @@ OpenCV is imported on the first OpenCV kernel call (:func:`cv2`), so that
 """
 from __future__ import annotations
 
+import os
+import threading
 import types
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Dict, Optional, Tuple
 
 import torch
 
 from ._checks import check_choice
 
-__all__ = ["BACKENDS", "cv2", "get_kernel", "opencv_unusable_reason", "register_kernel", "register_opencv_rule",
+__all__ = ["BACKENDS", "cv2", "get_kernel", "map_images", "opencv_unusable_reason", "register_kernel", "register_opencv_rule",
            "registered", "resolve"]
 
 #: The backend names every dispatched op accepts.
@@ -107,3 +110,46 @@ def cv2() -> types.ModuleType:
 
         _cv2 = module
     return _cv2
+
+
+# --------------------------------------------------------------------------- image-level parallelism
+
+#: The pool of :func:`map_images` and its size; rebuilt for another thread count and in a forked child.
+_POOL: Optional[ThreadPoolExecutor] = None
+_POOL_KEY: Tuple[int, int] = (0, 0)
+_POOL_LOCK = threading.Lock()
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    global _POOL, _POOL_KEY
+    key = (os.getpid(), workers)
+    with _POOL_LOCK:
+        if _POOL is None or _POOL_KEY != key:
+            if _POOL is not None and _POOL_KEY[0] == key[0]:
+                _POOL.shutdown(wait=False)
+            _POOL = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="e2h-images")
+            _POOL_KEY = key
+        return _POOL
+
+
+def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None) -> None:
+    """Call ``fn(i)`` for ``i in range(n)``: the images of a batch on up to ``threads`` threads.
+
+    For per-image kernels that release the GIL (OpenCV's): each image runs on
+    one thread, so a batch keeps every core busy without nested thread pools.
+    ``threads`` defaults to ``torch.get_num_threads()`` (the user's
+    ``OMP_NUM_THREADS`` / ``torch.set_num_threads``); with one thread, one
+    image, or when called from a worker of this pool, the calls run in the
+    calling thread, in order. An exception of ``fn`` is raised here after
+    every started call has finished.
+    """
+    workers = min(n, torch.get_num_threads() if threads is None else threads)
+    if workers <= 1 or threading.current_thread().name.startswith("e2h-images"):
+        for i in range(n):
+            fn(i)
+        return
+    futures = [_pool(workers).submit(fn, i) for i in range(n)]
+    errors = [f.exception() for f in futures]  # waits for all
+    for e in errors:
+        if e is not None:
+            raise e

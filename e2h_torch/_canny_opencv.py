@@ -192,23 +192,32 @@ def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: fl
         if gradients:
             gx = torch.empty((b, 1, h, w), dtype=torch.float32)
             gy = torch.empty((b, 1, h, w), dtype=torch.float32)
-        for i in range(b):
+            gx_np, gy_np = gx.numpy()[:, 0], gy.numpy()[:, 0]
+
+        def exact(i: int) -> None:
             dx, dy = _canny_u8(g[i], low / _U8_SCALE, high / _U8_SCALE, mag_np[i], edges_np[i])
-            if gx is not None:
-                torch.mul(torch.from_numpy(dx), _U8_SCALE, out=gx[i, 0])
-                torch.mul(torch.from_numpy(dy), _U8_SCALE, out=gy[i, 0])
+            if gx is not None:  # NumPy: one thread per image, no nested thread pool
+                np.multiply(dx, np.float32(_U8_SCALE), out=gx_np[i], dtype=np.float32)
+                np.multiply(dy, np.float32(_U8_SCALE), out=gy_np[i], dtype=np.float32)
+
+        _backends.map_images(exact, b)
         return magnitude, edges, gx, gy
     q = gradient_scale(grey, low, high)
     taps = as_taps(gaussian_taps(sigma) if sigma > 0 else None)
     scale = 1.0 / 255.0 if grey.dtype == torch.uint8 else 1.0
-    # the Sobel sums of the batch for gx, gy, else of one image at a time (reused: canny needs them at the edges)
-    sx = np.empty((b if gradients else 1, h, w), np.float32)
-    sy = np.empty_like(sx)
-    for i in range(b):
-        j = i if gradients else 0
-        e = sobel_canny(g[i], taps, scale, q, 8.0 * low * q, 8.0 * high * q, sx[j], sy[j], edges_np[i])
-        _edges_and_values(e, mag_np[i], sx[j], sy[j], np.float32(0.125))
-    if gradients:
+    # the Sobel sums of the batch for gx, gy, else of each image while it is processed (canny needs them at
+    # its edges only)
+    sx = np.empty((b, h, w), np.float32) if gradients else None
+    sy = np.empty((b, h, w), np.float32) if gradients else None
+
+    def smoothed(i: int) -> None:
+        ax = np.empty((h, w), np.float32) if sx is None else sx[i]
+        ay = np.empty((h, w), np.float32) if sy is None else sy[i]
+        e = sobel_canny(g[i], taps, scale, q, 8.0 * low * q, 8.0 * high * q, ax, ay, edges_np[i])
+        _edges_and_values(e, mag_np[i], ax, ay, np.float32(0.125))
+
+    _backends.map_images(smoothed, b)
+    if sx is not None and sy is not None:
         gx = torch.from_numpy(sx).mul_(0.125).view(b, 1, h, w)
         gy = torch.from_numpy(sy).mul_(0.125).view(b, 1, h, w)
     return magnitude, edges, gx, gy

@@ -23,7 +23,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from . import _backends, _canny_opencv  # noqa: F401  (_canny_opencv registers the OpenCV kernel)
+from . import _backends, _canny_opencv  # _canny_opencv registers the OpenCV kernel
 from ._checks import (FLOAT_DTYPES, IMAGE_DTYPES, check_bool, check_choice, check_finite, check_image, check_number,
                       check_same_device, check_thresholds)
 from ._edges_strips import Scratch, edge_features_core, nms_padded, sobel_sums
@@ -283,7 +283,7 @@ def canny(
     *,
     relative: bool = False,
     hysteresis: bool = True,
-    backend: str = "torch",
+    backend: str = "auto",
 ) -> Tuple[torch.Tensor, torch.Tensor]:
     r"""Canny edge detector with exact hysteresis.
 
@@ -301,18 +301,22 @@ def canny(
         relative: thresholds are fractions of each image's maximum magnitude.
         hysteresis: if ``False``, ``edges`` are all NMS pixels with magnitude
             > ``low_threshold``.
-        backend: ``"torch"`` (default), ``"opencv"`` or ``"auto"`` (OpenCV's
-            kernels for CPU uint8 / float32 input without autograd and
-            absolute thresholds, else torch), as :func:`edge_features`; the
-            OpenCV kernel is 4-6x faster on CPU and keeps the magnitude on
-            the edge pixels only.
+        backend: ``"auto"`` (default: OpenCV's kernels for CPU uint8 /
+            float32 input without autograd and with absolute thresholds, the
+            torch kernel elsewhere: other devices, float64, autograd,
+            ``torch.compile``), ``"torch"`` or ``"opencv"``, as
+            :func:`edge_features`. The outputs mean the same with every
+            kernel: the edges differ only at comparison ties (under 0.1 % of
+            the pixels, see :func:`edge_features`), the magnitudes agree to
+            float rounding. On CPU the OpenCV kernel runs the images of a
+            batch in parallel (``torch.get_num_threads()`` threads).
 
     Returns:
         ``(magnitude, edges)``, each :math:`(B, 1, H, W)`: the L2 gradient
-        magnitude times the NMS mask (float32 for uint8 input, else the input
-        dtype; differentiable), and the bool edge mask. With the OpenCV kernel
-        the magnitude is kept on the edge pixels only (see
-        :func:`edge_features`).
+        magnitude on the edge pixels and 0 elsewhere (float32 for uint8 input,
+        else the input dtype; differentiable with the torch kernel), and the
+        bool edge mask. (:func:`edge_features` keeps the torch kernel's
+        magnitude on the whole NMS ridge, and the gradients.)
 
     Raises:
         TypeError, ValueError: as :func:`edge_features` (bad dtype, shape,
@@ -344,6 +348,8 @@ def canny(
     # same computation as edge_features, without the gx, gy that canny does not return
     magnitude, edges, _, _ = kernel(input, float(low_threshold), float(high_threshold), float(sigma), relative,
                                     hysteresis, False)
+    if kernel is not _canny_opencv.opencv_edge_features:  # the torch kernel keeps the NMS ridge: the magnitude on the edges only
+        magnitude = magnitude * edges
     return magnitude, edges
 
 
@@ -360,7 +366,7 @@ class Canny(nn.Module):
     """
 
     def __init__(self, low_threshold: float = 0.1, high_threshold: float = 0.2, sigma: float = 1.0,
-                 relative: bool = False, hysteresis: bool = True, backend: str = "torch") -> None:
+                 relative: bool = False, hysteresis: bool = True, backend: str = "auto") -> None:
         super().__init__()
         _check_params(low_threshold, high_threshold, sigma, relative, hysteresis)
         check_choice(backend, "backend", _backends.BACKENDS)

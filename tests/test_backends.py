@@ -62,3 +62,50 @@ def test_import_loads_neither_opencv_nor_dynamo():
             "print(sorted(m for m in ('cv2', 'torch._dynamo') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_map_images_calls_each_index_once_and_raises_the_error():
+    seen = []
+    _backends.map_images(seen.append, 7, threads=3)
+    assert sorted(seen) == list(range(7))
+    order = []
+    _backends.map_images(order.append, 5, threads=1)  # one thread: in the calling thread, in order
+    assert order == list(range(5))
+
+    def fail(i):
+        if i == 2:
+            raise ValueError("image 2")
+
+    with pytest.raises(ValueError, match="image 2"):
+        _backends.map_images(fail, 4, threads=2)
+
+
+def test_map_images_follows_the_torch_thread_setting():
+    import threading
+
+    before = torch.get_num_threads()
+    names = set()
+    try:
+        torch.set_num_threads(1)
+        _backends.map_images(lambda i: names.add(threading.current_thread().name), 4)
+        assert names == {threading.current_thread().name}
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_map_images_works_in_a_forked_child():
+    import multiprocessing as mp
+
+    _backends.map_images(lambda i: None, 4, threads=2)  # the pool exists in the parent
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=_child_map, args=(q,))
+    p.start()
+    p.join(60)
+    assert p.exitcode == 0 and q.get(timeout=5) == list(range(6))
+
+
+def _child_map(q):
+    out = []
+    _backends.map_images(out.append, 6, threads=2)
+    q.put(sorted(out))

@@ -118,23 +118,39 @@ def test_autograd_and_other_dtypes_take_the_torch_kernel():
     mag, edges = canny(x, LOW, HIGH, 1.0, backend="auto")  # autograd records, so torch
     assert mag.requires_grad
     ref_mag, ref_edges = canny(x, LOW, HIGH, 1.0, backend="torch")
-    assert torch.equal(edges, ref_edges) and torch.equal(mag, ref_mag)  # the ridge magnitude: the torch kernel's
+    assert torch.equal(edges, ref_edges) and torch.equal(mag, ref_mag)  # the torch kernel's
     mag.sum().backward()
     assert x.grad is not None and x.grad.abs().sum() > 0
-    with torch.no_grad():  # no recording: OpenCV, whose magnitude is 0 off the edges
-        mag, edges = canny(x, LOW, HIGH, 1.0, backend="auto")
-        assert not mag[~edges].any() and (ref_mag.detach()[~ref_edges] > 0).any()
+    with torch.no_grad():  # no recording: OpenCV, the same values up to ties
+        cv_mag, cv_edges = canny(x, LOW, HIGH, 1.0, backend="auto")
+        assert not cv_mag[~cv_edges].any() and not ref_mag.detach()[~ref_edges].any()
+        both = cv_edges & ref_edges
+        torch.testing.assert_close(cv_mag[both], ref_mag.detach()[both], rtol=1e-5, atol=0)
     x64 = texture(torch.float64)
     assert torch.equal(canny(x64, LOW, HIGH, 1.0, backend="auto")[1], canny(x64, LOW, HIGH, 1.0, backend="torch")[1])
 
 
-def test_default_backend_is_torch_everywhere():
-    # the default keeps one meaning of the outputs on every device, with or without autograd
+def test_default_backend_is_auto_with_one_meaning_of_the_outputs():
+    # canny's default takes OpenCV's kernels for CPU inference and the torch kernel elsewhere; its magnitude is
+    # the magnitude on the edge pixels with either kernel
     x = texture()
     with torch.no_grad():
         mag, edges = canny(x, LOW, HIGH, 1.0)
+        cv_mag, cv_edges = canny(x, LOW, HIGH, 1.0, backend="opencv")
         ref_mag, ref_edges = canny(x, LOW, HIGH, 1.0, backend="torch")
-    assert torch.equal(mag, ref_mag) and torch.equal(edges, ref_edges) and (mag[~edges] > 0).any()
+    assert torch.equal(mag, cv_mag) and torch.equal(edges, cv_edges)
+    assert Canny().backend == "auto"
+    assert not ref_mag[~ref_edges].any() and not mag[~edges].any()
+    ridge = edge_features(x, LOW, HIGH, 1.0)  # edge_features keeps the torch kernel's NMS ridge by default
+    assert (ridge.magnitude[~ridge.edges] > 0).any()
+    torch.testing.assert_close(ref_mag, ridge.magnitude * ridge.edges, rtol=0, atol=0)
+    assert (edges != ref_edges).sum().item() <= 1e-3 * edges.numel()
+    both = edges & ref_edges
+    torch.testing.assert_close(mag[both], ref_mag[both], rtol=1e-5, atol=0)
+    # a tensor that records autograd takes the torch kernel under "auto": the same values, differentiable
+    g = x.clone().requires_grad_(True)
+    g_mag, g_edges = canny(g, LOW, HIGH, 1.0)
+    assert g_mag.requires_grad and torch.equal(g_edges, ref_edges) and torch.equal(g_mag.detach(), ref_mag)
 
 
 def test_explicit_opencv_says_why_it_does_not_apply():

@@ -343,9 +343,11 @@ def test_gradients_are_smoothed_sobel():
 def test_thresholds_strict_and_hysteresis_flag():
     x = _batch(3, 1)
     low, high = 0.03, 0.08
-    mag, edges = canny(x, low, high, 1.0, backend="torch")  # the ridge magnitude is the torch kernel's
+    ridge = edge_features(x, low, high, 1.0, backend="torch")  # the magnitude on the whole NMS ridge
+    mag, edges = ridge.magnitude, ridge.edges
     _, cand = canny(x, low, high, 1.0, hysteresis=False, backend="torch")
     assert cand.equal(mag > low)  # candidates: on the ridge and > low
+    assert torch.equal(canny(x, low, high, 1.0, backend="torch")[0], mag * edges)  # canny: on the edges
     assert (cand | ~edges).all()  # hysteresis keeps a subset
     assert edges.sum() < cand.sum()
     assert (edges | ~(mag > high)).all()  # strong pixels are always kept
