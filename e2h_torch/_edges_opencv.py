@@ -102,14 +102,17 @@ def opencv_edge_points(grey: torch.Tensor, low: float, high: float, taps: Option
     k = as_taps(taps)
     # thresholds in int16 units: the magnitude is the Sobel sum / 8
     lo_c, hi_c = 8.0 * low * q, 8.0 * high * q
-    found: List[np.ndarray] = []
-    owners: List[int] = []
-    for i in range(b):
+    per_image: List[Optional[np.ndarray]] = [None] * b
+
+    def image(i: int) -> None:
         edges = sobel_canny(g[i], k, scale, q, lo_c, hi_c, sx[i], sy[i])
         xy = cv2.findNonZero(edges)  # (N, 1, 2) x, y; row-major
         if xy is not None:
-            found.append(xy.reshape(-1, 2))
-            owners.append(i)
+            per_image[i] = xy.reshape(-1, 2)
+
+    _backends.map_images(image, b)
+    owners = [i for i, xy in enumerate(per_image) if xy is not None]
+    found = [per_image[i] for i in owners]
     if found:
         xy_t = torch.from_numpy(np.concatenate(found)).long()
         counts = torch.tensor([len(f) for f in found])

@@ -44,7 +44,7 @@ import torch
 from ._hough_refine import crop_edge_points, crops, fit_in_crops, to_full_resolution
 from ._hough_search import SIGNS
 from ._hough_vote import EdgePoints
-from .ellipse import fit_ellipse
+from .ellipse import fit_conic, fit_ellipse
 
 #: Cosine of the largest angle between an edge point's gradient and the expected normal (radial in round 1,
 #: the ellipse's normal after): an ellipse of axis ratio 0.6 turns its normal up to 28 degrees off radial.
@@ -203,13 +203,14 @@ def fit_ellipses(pts: EdgePoints, origin: torch.Tensor, coarse: torch.Tensor, *,
     xy, normal = (torch.gather(v, 1, order[..., None].expand(-1, -1, 2)) for v in (xy, normal))
     weight, used = torch.gather(weight, 1, order), torch.gather(keep, 1, order)
     mask = _annulus(xy, normal, used, centre, radius, min_axis_ratio, margin, polarity)
-    fit = fit_ellipse(xy, weight, mask, robust_px=3.0, min_axis_ratio=min_axis_ratio, max_rms_px=max_rms_px,
-                      max_centre_se_px=max_centre_se_px)
-    for band, tukey in ROUNDS:
-        dist, grad = _conic_values(fit.conic, xy)
+    conic = fit_conic(xy, weight, mask, refine_iters=1, robust_px=3.0)  # selects the points of the next round only
+    for i, (band, tukey) in enumerate(ROUNDS):
+        dist, grad = _conic_values(conic, xy)
         mask = used & (dist.abs() <= band) & _direction_ok(normal, grad, polarity)
-        fit = fit_ellipse(xy, weight, mask, robust_px=tukey, min_axis_ratio=min_axis_ratio, max_rms_px=max_rms_px,
-                          max_centre_se_px=max_centre_se_px)
+        if i + 1 < len(ROUNDS):
+            conic = fit_conic(xy, weight, mask, robust_px=tukey)
+    fit = fit_ellipse(xy, weight, mask, robust_px=ROUNDS[-1][1], min_axis_ratio=min_axis_ratio,
+                      max_rms_px=max_rms_px, max_centre_se_px=max_centre_se_px)
     cx, cy, a, b, ang = fit.params.unbind(-1)
     # the gradient-magnitude ridge of a blurred disk lies inside its edge by about (sigma^2 + 0.5) / (2 r)
     # (0.5: the Sobel's own blur), as for the circle fit

@@ -1,9 +1,9 @@
 """Circle Hough on images: the grey image, its sparse edge points, and the transform at one resolution (private).
 
-The edge points (stage 1 of the transform) come from the active tiles of a
-mostly flat image (``_flat_tiles``, with ``skip_flat``) or from the dense edge
-features (``_edges_opencv.dense_edge_points``: the torch ops or OpenCV's
-kernels), computed on sub-batches of at most :data:`EDGE_CHUNK_PIXELS` pixels:
+The edge points (stage 1 of the transform) come from OpenCV's dense kernels
+where they apply, else from the torch ops: on the active tiles of a mostly
+flat image (``_flat_tiles``, with ``skip_flat``) or on the whole image
+(``_edges_opencv.dense_edge_points``), computed on sub-batches of at most :data:`EDGE_CHUNK_PIXELS` pixels:
 only the sparse points are kept.
 """
 from __future__ import annotations
@@ -61,7 +61,8 @@ def detect(image: torch.Tensor, params: HoughParams) -> HoughResult:
 def _edge_points(part: torch.Tensor, params: HoughParams, unit: float) -> EdgePoints:
     subpixel = not params.coarse
     low, high, sigma = params.low_threshold, params.high_threshold, params.sigma
-    if params.skip_flat and not params.relative:
+    if params.skip_flat and not params.relative and params.backend == "torch":
+        # (OpenCV's dense kernels, images in parallel, are faster than the torch kernel on the active tiles)
         check_finite(part, "input")  # the dense path checks inside its kernels
         pts = tiled_edge_points(part, low, high, sigma, unit, subpixel=subpixel)
         if pts is not None:

@@ -280,6 +280,36 @@ def _normalise(points: torch.Tensor, w: torch.Tensor) -> Tuple[torch.Tensor, tor
     return q / scale[:, None, None], mean, scale
 
 
+def _fit_normalised(points: torch.Tensor, w_in: torch.Tensor, usable: torch.Tensor, n_used: torch.Tensor,
+                    refine_iters: int, robust_px: Optional[float], min_points: int):
+    """The fit of :func:`fit_ellipse` in normalised coordinates (B >= 1, arguments checked): ``(theta (B, 6), u
+    (B, N, 2), mean (B, 2), scale (B,), normalised weights (B, N), enough (B,), ok (B,))``."""
+    wd = _work_dtype(points.device)
+    n = points.shape[1]
+    p = torch.where(usable[..., None], points, torch.zeros_like(points)).to(wd)
+    w = torch.where(usable, w_in, torch.zeros_like(w_in)).to(wd)
+    wsum = w.sum(-1)
+    enough = (n_used >= min_points) & (wsum > 0)
+    wn = w / torch.where(enough, wsum, torch.ones_like(wsum))[:, None]
+    wn = torch.where(enough[:, None], wn, torch.full_like(wn, 1.0 / max(1, n)))
+    u, mean, scale = _normalise(p, wn)
+    theta, ok = _halir_flusser(u, wn)
+    theta = _gauss_newton(theta, u, wn, refine_iters, None if robust_px is None else float(robust_px) / scale[:, None])
+    return theta, u, mean, scale, wn, enough, ok
+
+
+def fit_conic(points: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor, *, refine_iters: int = 3,
+              robust_px: Optional[float] = None, min_points: int = 6) -> torch.Tensor:
+    """The conic (B, 6) of :func:`fit_ellipse` alone, unchecked (B >= 1): its fit without the parameters,
+    residuals, standard errors and validity (for a fit that only selects points for the next one).
+    ``points`` (B, N, 2) float, ``weights`` (B, N) float, ``mask`` (B, N) bool, as :func:`fit_ellipse`."""
+    usable = torch.isfinite(points).all(-1) & torch.isfinite(weights) & (weights > 0) & mask
+    theta, _, mean, scale, _, _, _ = _fit_normalised(points, weights, usable, usable.sum(-1), refine_iters,
+                                                     robust_px, min_points)
+    conic = _denormalise_conic(theta, mean, scale)
+    return torch.where(torch.isfinite(conic).all(-1, keepdim=True), conic, torch.zeros_like(conic)).to(points.dtype)
+
+
 def fit_ellipse(
     points: torch.Tensor,
     weights: Optional[torch.Tensor] = None,
@@ -346,16 +376,9 @@ def fit_ellipse(
         return EllipseFit(z(0, 5), z(0, 6), torch.zeros(0, dtype=torch.bool, device=dev), z(0), z(0, n), z(0, 2),
                           torch.zeros(0, dtype=torch.long, device=dev))
     wd = _work_dtype(dev)
-    p = torch.where(usable[..., None], points, torch.zeros_like(points)).to(wd)
-    w = torch.where(usable, w_in, torch.zeros_like(w_in)).to(wd)
     n_used = usable.sum(-1)
-    wsum = w.sum(-1)
-    enough = (n_used >= min_points) & (wsum > 0)
-    wn = w / torch.where(enough, wsum, torch.ones_like(wsum))[:, None]
-    wn = torch.where(enough[:, None], wn, torch.full_like(wn, 1.0 / max(1, n)))
-    u, mean, scale = _normalise(p, wn)
-    theta, ok = _halir_flusser(u, wn)
-    theta = _gauss_newton(theta, u, wn, int(refine_iters), None if robust_px is None else float(robust_px) / scale[:, None])
+    theta, u, mean, scale, wn, enough, ok = _fit_normalised(points, w_in, usable, n_used, int(refine_iters),
+                                                            robust_px, min_points)
     params_u, _, real = _centre_and_axes(theta)
     # residuals and the centre's standard error, in normalised units, then px
     r, jac = _sampson_jacobian(theta, u)

@@ -60,10 +60,20 @@ SHAPES = ("ellipse", "circle")
 #: circle through a disk seen at 50 degrees of tilt (axis ratio 0.64) meets only 0.5-0.65 of its perimeter
 #: within a coarse pixel; the ellipse fit then decides whether the disk is found.
 ELLIPSE_PROPOSAL = 0.7
-#: Frames per sub-batch on CPU: larger batches are split, as their intermediates then
-#: stay in cache (`e2h-torch bench --stages detector --batch 8,32`: batch 32 runs at the
-#: per-frame cost of batch 8 or below).
+#: Frames per sub-batch of the coarse stage on CPU: larger batches are split, as its
+#: whole-frame intermediates then stay in cache. The fine stage runs once on the crops
+#: of the whole batch (its cost is mostly per operation, not per crop).
 CPU_CHUNK = 8
+
+
+class _Coarse(NamedTuple):
+    """The coarse stage's proposals for the 2T disks (frame i: rows 2i red, 2i + 1 blue), full-resolution px."""
+
+    circles: torch.Tensor  # (2T, 3) x, y, r
+    found: torch.Tensor  # (2T,) bool
+    score: torch.Tensor  # (2T,)
+    start: torch.Tensor  # (2T, 3) the ellipse fit's start circles (blob moments; ``circles`` where not found)
+    filtered: Optional[torch.Tensor]  # (T, 3, H, W) the filtered frames where the coarse stage ran at full size
 
 
 class FiducialResult(NamedTuple):
@@ -169,9 +179,9 @@ class FiducialDetector(nn.Module):
 
     Shape:
         - Input: (T, 3, H, W) RGB frames, uint8 or float in [0, 1], any device.
-          On CPU, batches of more than :data:`CPU_CHUNK` frames are run in
-          sub-batches of that size (the same values; their intermediates then
-          stay in cache).
+          On CPU, the coarse stage of batches of more than :data:`CPU_CHUNK`
+          frames runs in sub-batches of that size (the same values; their
+          intermediates then stay in cache), the fine stage on the whole batch.
         - Output: :class:`FiducialResult` with tensors on the input's device.
     """
 
@@ -268,11 +278,14 @@ class FiducialDetector(nn.Module):
         if frames.is_floating_point() and frames.dtype != fdt:
             frames = frames.to(fdt)
         if dev.type == "cpu" and t > CPU_CHUNK and not torch.compiler.is_compiling():
-            # on CPU, sub-batches whose intermediates stay in cache (each frame's result is
+            # on CPU, coarse sub-batches whose intermediates stay in cache (each frame's proposals are
             # independent of the others in its batch: the same values, tested)
-            parts = [self._detect(frames[i : i + CPU_CHUNK], fdt, radii) for i in range(0, t, CPU_CHUNK)]
-            return FiducialResult(*(torch.cat(f, dim=0) for f in zip(*parts)))
-        return self._detect(frames, fdt, radii)
+            parts = [self._coarse(frames[i : i + CPU_CHUNK], fdt, radii) for i in range(0, t, CPU_CHUNK)]
+            filtered = None if parts[0].filtered is None else torch.cat([p.filtered for p in parts])
+            coarse = _Coarse(*(torch.cat(v) for v in zip(*(p[:4] for p in parts))), filtered)
+        else:
+            coarse = self._coarse(frames, fdt, radii)
+        return self._fine(frames, coarse, fdt)
 
     def radii_for(self, height: int, width: int) -> Tuple[float, float]:
         """``radius_range`` bounded by a frame of ``height`` x ``width`` px: r_max at most half its smaller side.
@@ -293,13 +306,13 @@ class FiducialDetector(nn.Module):
             r_max = bound
         return r_min, r_max
 
-    def _detect(self, frames: torch.Tensor, fdt: torch.dtype, radii: Tuple[float, float]) -> FiducialResult:
+    def _coarse(self, frames: torch.Tensor, fdt: torch.dtype, radii: Tuple[float, float]) -> _Coarse:
+        """Steps 1-3 on (T, 3, H, W) ``frames``: the proposals of both colours of every frame."""
         t = frames.shape[0]
         r_min, r_max = radii
         k = self.kernel_size
-
-        # Coarse: the filter on the area-downsampled frames (a quarter of the
-        # work at downsample 2), then both colours of all frames in one batch (2T, 1, h, w).
+        # The filter on the area-downsampled frames (a quarter of the work at downsample 2), then both
+        # colours of all frames in one batch (2T, 1, h, w).
         f = self.downsample
         small = area_downsample(frames, f)
         small = hybrid_median_blur(small, k) if k else small
@@ -313,13 +326,25 @@ class FiducialDetector(nn.Module):
         circles, score, valid = res
         best = to_full_resolution(circles[:, 0], f)  # (2T, 3)
         found = valid[:, 0] & (score[:, 0] >= threshold)
-        best_score = score[:, 0]
+        start = best
+        if self.shape == "ellipse":
+            idx = found.nonzero().squeeze(1)
+            if idx.numel() > 0:
+                start = best.clone()
+                start[idx] = blob_circles(ev, idx, circles[idx, 0], f, self.min_axis_ratio).to(best.dtype)
+        return _Coarse(best, found, score[:, 0], start, small if f == 1 else None)
+
+    def _fine(self, frames: torch.Tensor, coarse: _Coarse, fdt: torch.dtype) -> FiducialResult:
+        """Steps 4-5: the coarse proposals located in full-resolution crops of (T, 3, H, W) ``frames``."""
+        t = frames.shape[0]
+        k = self.kernel_size
+        f = self.downsample
+        best, found, best_score = coarse.circles, coarse.found, coarse.score
         # (2T, 5) cx, cy, a, b, angle_deg: the coarse circle until the fine stage locates it
         shape = torch.cat([best, best[:, 2:], torch.zeros_like(best[:, :1])], 1)
 
-        # Fine: full-resolution crops around the coarse circles that were found,
-        # filtered here: with a margin of the filter's radius, the filtered crop
-        # equals the crop of the filtered frame (replicate border included).
+        # Full-resolution crops around the coarse circles that were found, filtered here: with a margin of the
+        # filter's radius, the filtered crop equals the crop of the filtered frame (replicate border included).
         idx = found.nonzero().squeeze(1)
         if idx.numel() > 0:
             if self.refine_on == "luma":
@@ -327,7 +352,7 @@ class FiducialDetector(nn.Module):
             else:
                 polarity, lo, hi = "bright", self.low_threshold, self.high_threshold
             # the frames were filtered at full resolution already where f == 1
-            source, pad = (small, 0) if f == 1 else (frames, k // 2)
+            source, pad = (coarse.filtered, 0) if coarse.filtered is not None else (frames, k // 2)
             prepare = (lambda crop: self._fine_image(crop, idx, pad, f, fdt))
             shape = shape.clone()
             if self.shape == "circle":
@@ -341,7 +366,7 @@ class FiducialDetector(nn.Module):
                     source, idx // 2, best[idx], margin=self.fine_radius_margin, sigma=self.sigma, low=lo, high=hi,
                     polarity=polarity, min_axis_ratio=self.min_axis_ratio, max_rms_px=self.max_fit_rms_px,
                     max_centre_se_px=self.max_centre_se_px, min_arc=self.min_arc, pad=pad, prepare=prepare,
-                    start=blob_circles(ev, idx, circles[idx, 0], f, self.min_axis_ratio))
+                    start=coarse.start[idx])
                 shape[idx] = loc.params.to(shape.dtype)
                 found = found.clone()
                 found[idx] = loc.ok

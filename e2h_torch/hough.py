@@ -176,9 +176,10 @@ def hough_circles(
             neighbourhood's range of values can give a gradient above
             ``low_threshold`` (and their neighbours): the same result, several
             times faster on mostly flat images such as colour-evidence maps;
-            images where most tiles are busy take the dense path. Absolute
-            thresholds only (ignored with ``relative=True``); one more host
-            synchronisation.
+            images where most tiles are busy take the dense path. For the
+            torch kernel (where OpenCV's kernels apply, they run dense: image
+            by image in parallel, faster still). Absolute thresholds only
+            (ignored with ``relative=True``); one more host synchronisation.
         downsample: coarse-to-fine when > 1: the transform runs on the image
             area-averaged by this factor (radii, ``min_distance`` scaled), and
             each circle it finds is located again at full resolution in a crop

@@ -39,7 +39,7 @@ def test_same_circles_as_dense(sigma, dtype):
         x = x.to(dtype)
     kw = dict(max_circles=3, threshold=0.3, polarity="bright", low_threshold=0.05, high_threshold=0.12, sigma=sigma)
     dense = hough_circles(x, (8, 18), backend="torch", **kw)  # the tiles are exact w.r.t. the torch ops
-    tiled = hough_circles(x, (8, 18), skip_flat=True, **kw)
+    tiled = hough_circles(x, (8, 18), skip_flat=True, backend="torch", **kw)  # (OpenCV's kernels take no tiles)
     for a, b in zip(dense, tiled):
         assert torch.equal(a, b)
     assert int(dense.valid.sum()) == 5  # the test exercises real circles
