@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from typing import Callable, List, Optional, Tuple, TypeVar
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -405,24 +406,41 @@ def _area_sums(x: torch.Tensor, factor: int) -> torch.Tensor:
 
 @_backends.register_kernel("area_downsample", "opencv")
 def _area_opencv(x: torch.Tensor, f: int) -> torch.Tensor:
-    """:func:`area_downsample` by ``f`` (2 or odd) of uint8 CPU (..., H, W), H and W multiples of ``f``:
-    ``cv2.resize(INTER_AREA)`` plane by plane.
+    """:func:`area_downsample` by ``f`` (2 or odd) of uint8 CPU (..., H, W), H and W multiples of ``f``,
+    plane by plane (the planes in parallel, :func:`e2h_torch._backends.map_images`).
 
-    For an exact factor of 2 OpenCV averages each 2 x 2 block in integers,
-    ``(a + b + c + d + 2) >> 2`` (its SIMD path); for another integer factor
-    it rounds ``sum * (1 / f^2)`` to the nearest integer in float. Both equal
-    the rounded-half-up mean of the torch path (tested): for odd ``f`` no
-    mean is a tie (``sum / f^2`` is at least ``1 / (2 f^2)`` from a half),
-    far above the float rounding; even ``f > 2`` has ties, rounded
-    differently, and takes the torch path.
+    ``f = 2``: ``cv2.resize(INTER_AREA)``, which averages each 2 x 2 block in
+    integers, ``(a + b + c + d + 2) >> 2`` (its SIMD path). Odd ``f`` (up to
+    15, whose sums fit in uint16): the block sums by row slices added in
+    uint16, a transpose, the same again, and ``cv2.convertScaleAbs`` by
+    ``1 / f^2`` (rounding to nearest: no mean of an odd block is a tie, as
+    ``sum / f^2`` is at least ``1 / (2 f^2)`` from a half), several times
+    faster than ``cv2.resize``'s generic area loop; larger odd ``f``:
+    ``cv2.resize``, which rounds ``sum * (1 / f^2)`` to nearest as well. Each
+    equals the rounded-half-up mean of the torch path (tested); even
+    ``f > 2`` has ties, rounded differently, and takes the torch path.
     """
     cv2 = _backends.cv2()
     h, w = x.shape[-2:]
     planes = x.reshape(-1, h, w)  # the input view (rows and columns beyond a multiple cropped): strided rows
     out = torch.empty(planes.shape[0], h // f, w // f, dtype=torch.uint8)
     src, dst = planes.numpy(), out.numpy()
-    for i in range(src.shape[0]):
-        cv2.resize(src[i], (w // f, h // f), dst=dst[i], interpolation=cv2.INTER_AREA)
+    summed = f % 2 == 1 and f * f * 255 <= np.iinfo(np.uint16).max
+
+    def plane(i: int) -> None:
+        if not summed:
+            cv2.resize(src[i], (w // f, h // f), dst=dst[i], interpolation=cv2.INTER_AREA)
+            return
+        rows = np.add(src[i, 0::f], src[i, 1::f], dtype=np.uint16)  # (h / f, w): sums of f rows
+        for r in range(2, f):
+            np.add(rows, src[i, r::f], out=rows)
+        cols = cv2.transpose(rows)  # (w, h / f)
+        block = np.add(cols[0::f], cols[1::f])  # (w / f, h / f)
+        for c in range(2, f):
+            np.add(block, cols[c::f], out=block)
+        dst[i] = cv2.transpose(cv2.convertScaleAbs(block, alpha=1.0 / (f * f)))
+
+    _backends.map_images(plane, src.shape[0])
     return out.view(*x.shape[:-2], h // f, w // f)
 
 

@@ -255,7 +255,8 @@ def reference_area_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
 @pytest.mark.parametrize("shape,layout", [((2, 3, 13, 17), "contiguous"), ((1, 3, 70, 131), "channels_last"),
                                           ((3, 1, 64, 96), "contiguous")])
 def test_area_downsample_uint8_is_the_rounded_mean(factor, shape, layout, backend):
-    # "auto": factors 2, 3, 5, 7 on CPU run cv2.resize(INTER_AREA), 4 the torch sums; "torch": all of
+    # "auto": on CPU factor 2 runs cv2.resize(INTER_AREA), 3, 5, 7 OpenCV's uint16 block sums, 4 the torch
+    # sums; "torch": all of
     # them the torch sums (as on other devices); all against the loop
     x = torch.randint(0, 256, shape, dtype=torch.uint8, generator=torch.Generator().manual_seed(factor))
     if layout == "channels_last":
@@ -268,6 +269,14 @@ def test_area_downsample_uint8_is_the_rounded_mean(factor, shape, layout, backen
     xf = x.double() / 255
     assert torch.allclose(area_downsample(xf, factor, backend=backend),
                           F.avg_pool2d(xf[..., : h * factor, : w * factor], factor))
+
+
+def test_area_downsample_large_odd_factor_takes_cv2_resize():
+    # 17 x 17 blocks of 255 overflow uint16 sums: OpenCV's kernel takes cv2.resize(INTER_AREA) there
+    x = torch.randint(0, 256, (1, 3, 70, 131), dtype=torch.uint8, generator=torch.Generator().manual_seed(17))
+    x[..., :17, :17] = 255
+    for backend in ("opencv", "torch"):
+        assert torch.equal(area_downsample(x, 17, backend=backend).long(), reference_area_downsample(x, 17))
 
 
 def test_area_downsample_does_not_modify_its_input_and_is_differentiable():
