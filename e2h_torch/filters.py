@@ -337,11 +337,10 @@ def area_downsample(input: torch.Tensor, factor: int, *, backend: str = "auto") 
         factor: integer >= 1 (1 returns the input itself).
         backend: ``"torch"`` (sums over ``f`` row slices, then over columns of
             the ``f`` times smaller result; any device), ``"opencv"``
-            (``cv2.resize(INTER_AREA)`` plane by plane: CPU uint8 input with
-            ``factor`` 2 or odd, which gives the same values, tested) or
-            ``"auto"`` (``"opencv"`` where it applies: several times faster
-            for f = 2, about as fast for odd f at batch 8 and faster on large
-            batches).
+            (OpenCV's kernels plane by plane, the planes in parallel: CPU
+            uint8 input with ``factor`` 2 or odd, which gives the same values,
+            tested) or ``"auto"`` (``"opencv"`` where it applies: 2-3x faster
+            than the torch sums on 720p frames with one thread).
 
     Returns:
         (B, C, H // factor, W // factor), the input's dtype. uint8 stays uint8:
