@@ -53,12 +53,18 @@ def crops(images: torch.Tensor, owner: torch.Tensor, centres: torch.Tensor, size
     ix = ix.clamp(0, max(0, w - size)) if w >= size else ix
     iy = iy.clamp(0, max(0, h - size)) if h >= size else iy
     origins = torch.stack([ix, iy], dim=1).to(centres.dtype)
-    if pad == 0 and h >= size and w >= size and not images.requires_grad:
-        # every crop lies inside its image: windows of a sliding-window view, rows of ``size`` elements copied
-        st, sc, sh, sw = images.stride()
-        view = images.as_strided((t, c, h - size + 1, w - size + 1, size, size), (st, sc, sh, sw, sh, sw),
-                                 images.storage_offset())
-        return view[owner, :, iy, ix], origins
+    full = size + 2 * pad
+    if h >= full and w >= full and not images.requires_grad:
+        x0, y0 = ix - pad, iy - pad
+        # with a pad, one host synchronisation (eager only): whether every padded crop lies inside its image
+        inside = pad == 0 or (not torch.compiler.is_compiling()
+                              and bool(((x0 >= 0) & (y0 >= 0) & (x0 <= w - full) & (y0 <= h - full)).all()))
+        if inside:
+            # windows of a sliding-window view: rows of ``full`` elements copied, no border to replicate
+            st, sc, sh, sw = images.stride()
+            view = images.as_strided((t, c, h - full + 1, w - full + 1, full, full), (st, sc, sh, sw, sh, sw),
+                                     images.storage_offset())
+            return view[owner, :, y0, x0], origins
     ar = torch.arange(-pad, size + pad, device=images.device)
     xs = (ix[:, None] + ar).clamp(0, w - 1)  # (N, S)
     ys = (iy[:, None] + ar).clamp(0, h - 1)

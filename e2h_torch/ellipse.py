@@ -201,10 +201,11 @@ def _gauss_newton(theta: torch.Tensor, u: torch.Tensor, w: torch.Tensor, iters: 
         return (wt * _sampson(th, u).square()).sum(-1)
 
     for _ in range(iters):
-        r, jac = _sampson_jacobian(theta, u)
+        r, jac = _sampson_jacobian(theta, u)  # r: the values of _sampson(theta, u)
         wt = w
         if robust is not None:
             wt = w * (1.0 - (r.detach() / robust).square()).clamp_min(0.0).square()
+        cost_now = (wt * r.square()).sum(-1)
         jw = jac * wt[..., None]
         h = jw.transpose(-1, -2) @ jac  # (B, 6, 6)
         gvec = (jw * r[..., None]).sum(-2)
@@ -212,7 +213,7 @@ def _gauss_newton(theta: torch.Tensor, u: torch.Tensor, w: torch.Tensor, iters: 
         h = _ridge(h + scale * theta[..., :, None] * theta[..., None, :], 64 * torch.finfo(u.dtype).eps)
         step, info = torch.linalg.solve_ex(h, -gvec[..., None])
         cand = _unit_conic(theta + step[..., 0])
-        better = (info == 0) & torch.isfinite(cand).all(-1) & (cost(cand, wt) <= cost(theta, wt))
+        better = (info == 0) & torch.isfinite(cand).all(-1) & (cost(cand, wt) <= cost_now)
         theta = torch.where(better[..., None], cand, theta)
     return theta
 
