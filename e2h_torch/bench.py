@@ -212,10 +212,11 @@ def canny_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
     lo, hi = 50.0, 100.0
     elo, ehi = lo / (8 * 255), hi / (8 * 255)
     cases = [
+        # the default backend "auto": OpenCV's kernels on CPU, the torch kernel elsewhere
         Case("canny", "e2h canny sigma=0 uint8", True, b, lambda: canny(g8, elo, ehi, sigma=0.0)),
-        Case("canny", "e2h canny sigma=0 uint8 backend=auto", True, b,
-             lambda: canny(g8, elo, ehi, sigma=0.0, backend="auto")),
         Case("canny", "e2h canny sigma=1 uint8", True, b, lambda: canny(g8, elo, ehi, sigma=1.0)),
+        Case("canny", "e2h canny sigma=0 uint8 backend=torch", True, b,
+             lambda: canny(g8, elo, ehi, sigma=0.0, backend="torch")),
     ]
     # OpenCV / scikit-image peers run on the CPU whatever --device is
     cases += [
