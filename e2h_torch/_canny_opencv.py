@@ -183,7 +183,9 @@ def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: fl
     g = grey.reshape(b, h, w).contiguous().numpy()
     if not hysteresis:
         high = low  # every candidate is strong: the edges are the candidates
-    magnitude = torch.zeros((b, 1, h, w), dtype=torch.float32)
+    # zeroed image by image in the workers (in parallel, while in cache): torch.zeros of the batch first
+    # costs most of a cv2.Canny call per frame (fresh pages faulted and cleared on one thread)
+    magnitude = torch.empty((b, 1, h, w), dtype=torch.float32)
     edges = torch.empty((b, 1, h, w), dtype=torch.bool)
     mag_np, edges_np = magnitude.numpy()[:, 0], edges.numpy()[:, 0].view(np.uint8)
     gx = gy = None
@@ -195,6 +197,7 @@ def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: fl
             gx_np, gy_np = gx.numpy()[:, 0], gy.numpy()[:, 0]
 
         def exact(i: int) -> None:
+            mag_np[i].fill(0.0)
             dx, dy = _canny_u8(g[i], low / _U8_SCALE, high / _U8_SCALE, mag_np[i], edges_np[i])
             if gx is not None:  # NumPy: one thread per image, no nested thread pool
                 np.multiply(dx, np.float32(_U8_SCALE), out=gx_np[i], dtype=np.float32)
@@ -214,6 +217,7 @@ def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: fl
         ax = np.empty((h, w), np.float32) if sx is None else sx[i]
         ay = np.empty((h, w), np.float32) if sy is None else sy[i]
         e = sobel_canny(g[i], taps, scale, q, 8.0 * low * q, 8.0 * high * q, ax, ay, edges_np[i])
+        mag_np[i].fill(0.0)
         _edges_and_values(e, mag_np[i], ax, ay, np.float32(0.125))
 
     _backends.map_images(smoothed, b)
