@@ -114,9 +114,14 @@ def _check_points(points: object, weights: object, mask: object) -> Tuple[torch.
 
 
 def _design(u: torch.Tensor) -> torch.Tensor:
-    """(B, N, 6) monomials ``(x^2, xy, y^2, x, y, 1)`` of points (B, N, 2)."""
+    """(B, N, 3, 6): at each point (B, N, 2) the monomials ``z = (x^2, xy, y^2, x, y, 1)`` and their derivatives
+    ``dz/dx``, ``dz/dy``. A conic's value and gradient at the points are one product with its coefficients
+    (:func:`_sampson_parts`); the points stay fixed over a fit, so this is built once per fit."""
     x, y = u[..., 0], u[..., 1]
-    return torch.stack([x * x, x * y, y * y, x, y, torch.ones_like(x)], dim=-1)
+    zero, one = torch.zeros_like(x), torch.ones_like(x)
+    return torch.stack([x * x, x * y, y * y, x, y, one,
+                        2 * x, y, zero, one, zero, zero,
+                        zero, x, 2 * y, zero, one, zero], dim=-1).view(*x.shape, 3, 6)
 
 
 def _ridge(m: torch.Tensor, rel: float) -> torch.Tensor:
@@ -127,13 +132,14 @@ def _ridge(m: torch.Tensor, rel: float) -> torch.Tensor:
     return m + (rel * tr + torch.finfo(m.dtype).tiny ** 0.5)[..., None, None] * eye
 
 
-def _halir_flusser(u: torch.Tensor, w: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Direct ellipse fit on normalised points ``u`` (B, N, 2) with weights ``w`` (B, N) summing to 1.
+def _halir_flusser(zs: torch.Tensor, w: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Direct ellipse fit on normalised points (their :func:`_design` ``zs``, (B, N, 3, 6)) with weights ``w``
+    (B, N) summing to 1.
 
     Returns the unit-norm conic (B, 6) and a bool ``ok`` (B,) (factorisations succeeded, S3 well conditioned).
     """
-    eps = torch.finfo(u.dtype).eps
-    z = _design(u)
+    eps = torch.finfo(zs.dtype).eps
+    z = zs[..., 0, :]
     s = (z * w[..., None]).transpose(-1, -2) @ z  # (B, 6, 6) weighted scatter
     s1, s2, s3 = s[..., :3, :3], s[..., :3, 3:], s[..., 3:, 3:]
     # S3 = [[xx, xy, x], [xy, yy, y], [x, y, 1]]: singular for collinear points; its conditioning is checked
@@ -145,9 +151,9 @@ def _halir_flusser(u: torch.Tensor, w: torch.Tensor) -> Tuple[torch.Tensor, torc
     m = 0.5 * (m + m.transpose(-1, -2))
     l, info = torch.linalg.cholesky_ex(_ridge(m, 1e3 * eps))
     ok = ok & (info == 0)
-    eye = torch.eye(3, dtype=u.dtype, device=u.device)
+    eye = torch.eye(3, dtype=zs.dtype, device=zs.device)
     l = torch.where(ok[..., None, None], l, eye)
-    c1 = torch.tensor([[0.0, 0.0, 2.0], [0.0, -1.0, 0.0], [2.0, 0.0, 0.0]], dtype=u.dtype, device=u.device)
+    c1 = torch.tensor([[0.0, 0.0, 2.0], [0.0, -1.0, 0.0], [2.0, 0.0, 0.0]], dtype=zs.dtype, device=zs.device)
     linv = torch.linalg.solve_triangular(l, eye.expand_as(l), upper=False)
     k = linv @ c1 @ linv.transpose(-1, -2)
     k = 0.5 * (k + k.transpose(-1, -2))
@@ -164,44 +170,40 @@ def _unit_conic(theta: torch.Tensor) -> torch.Tensor:
     return theta * (sign / theta.norm(dim=-1).clamp_min(torch.finfo(theta.dtype).tiny))[..., None]
 
 
-def _sampson_parts(theta: torch.Tensor, u: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Algebraic value f (B, N) and gradient (gx, gy) (B, N) of the conic at ``u``."""
-    a, b, c, d, e, f = theta.unbind(-1)
-    x, y = u[..., 0], u[..., 1]
-    val = (a[:, None] * x * x + b[:, None] * x * y + c[:, None] * y * y + d[:, None] * x + e[:, None] * y + f[:, None])
-    gx = 2 * a[:, None] * x + b[:, None] * y + d[:, None]
-    gy = b[:, None] * x + 2 * c[:, None] * y + e[:, None]
-    return val, gx, gy
+def _sampson_parts(theta: torch.Tensor, zs: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Algebraic value f (B, N) and gradient (gx, gy) (B, N) of the conics (B, 6) at the points of design ``zs``
+    (B, N, 3, 6, :func:`_design`)."""
+    v = (zs @ theta[:, None, :, None])[..., 0]  # (B, N, 3)
+    return v[..., 0], v[..., 1], v[..., 2]
 
 
-def _sampson(theta: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    val, gx, gy = _sampson_parts(theta, u)
-    g2 = (gx * gx + gy * gy).clamp_min(torch.finfo(u.dtype).tiny ** 0.5)
+def _sampson(theta: torch.Tensor, zs: torch.Tensor) -> torch.Tensor:
+    val, gx, gy = _sampson_parts(theta, zs)
+    g2 = (gx * gx + gy * gy).clamp_min(torch.finfo(zs.dtype).tiny ** 0.5)
     return val / torch.sqrt(g2)
 
 
-def _sampson_jacobian(theta: torch.Tensor, u: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+def _sampson_jacobian(theta: torch.Tensor, zs: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """Sampson distance r (B, N) and its derivative with respect to the conic (B, N, 6)."""
-    val, gx, gy = _sampson_parts(theta, u)
-    g2 = (gx * gx + gy * gy).clamp_min(torch.finfo(u.dtype).tiny ** 0.5)
+    v = (zs @ theta[:, None, :, None])[..., 0]  # (B, N, 3) value, gx, gy
+    val, grad = v[..., 0], v[..., 1:]
+    g2 = grad.square().sum(-1).clamp_min(torch.finfo(zs.dtype).tiny ** 0.5)
     g = torch.sqrt(g2)
-    x, y = u[..., 0], u[..., 1]
-    zero, one = torch.zeros_like(x), torch.ones_like(x)
-    z = _design(u)
-    zx = torch.stack([2 * x, y, zero, one, zero, zero], dim=-1)
-    zy = torch.stack([zero, x, 2 * y, zero, one, zero], dim=-1)
-    jac = z / g[..., None] - (val / (g2 * g))[..., None] * (gx[..., None] * zx + gy[..., None] * zy)
+    # d(val / g) = dz / g - val / g^3 (gx dzx + gy dzy)
+    tangent = (grad[..., :, None] * zs[..., 1:, :]).sum(-2)  # (B, N, 6)
+    jac = zs[..., 0, :] / g[..., None] - (val / (g2 * g))[..., None] * tangent
     return val / g, jac
 
 
-def _gauss_newton(theta: torch.Tensor, u: torch.Tensor, w: torch.Tensor, iters: int,
-                  robust: Optional[float]) -> torch.Tensor:
-    """Gauss-Newton rounds on the weighted (optionally Tukey-weighted) squared Sampson distances."""
+def _gauss_newton(theta: torch.Tensor, zs: torch.Tensor, w: torch.Tensor, iters: int,
+                  robust: Optional[torch.Tensor]) -> torch.Tensor:
+    """Gauss-Newton rounds on the weighted (optionally Tukey-weighted) squared Sampson distances at the points of
+    design ``zs`` (:func:`_design`)."""
     def cost(th: torch.Tensor, wt: torch.Tensor) -> torch.Tensor:
-        return (wt * _sampson(th, u).square()).sum(-1)
+        return (wt * _sampson(th, zs).square()).sum(-1)
 
     for _ in range(iters):
-        r, jac = _sampson_jacobian(theta, u)  # r: the values of _sampson(theta, u)
+        r, jac = _sampson_jacobian(theta, zs)  # r: the values of _sampson(theta, zs)
         wt = w
         if robust is not None:
             wt = w * (1.0 - (r.detach() / robust).square()).clamp_min(0.0).square()
@@ -210,7 +212,7 @@ def _gauss_newton(theta: torch.Tensor, u: torch.Tensor, w: torch.Tensor, iters: 
         h = jw.transpose(-1, -2) @ jac  # (B, 6, 6)
         gvec = (jw * r[..., None]).sum(-2)
         scale = h.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None] / 6
-        h = _ridge(h + scale * theta[..., :, None] * theta[..., None, :], 64 * torch.finfo(u.dtype).eps)
+        h = _ridge(h + scale * theta[..., :, None] * theta[..., None, :], 64 * torch.finfo(zs.dtype).eps)
         step, info = torch.linalg.solve_ex(h, -gvec[..., None])
         cand = _unit_conic(theta + step[..., 0])
         better = (info == 0) & torch.isfinite(cand).all(-1) & (cost(cand, wt) <= cost_now)
@@ -283,8 +285,9 @@ def _normalise(points: torch.Tensor, w: torch.Tensor) -> Tuple[torch.Tensor, tor
 
 def _fit_normalised(points: torch.Tensor, w_in: torch.Tensor, usable: torch.Tensor, n_used: torch.Tensor,
                     refine_iters: int, robust_px: Optional[float], min_points: int):
-    """The fit of :func:`fit_ellipse` in normalised coordinates (B >= 1, arguments checked): ``(theta (B, 6), u
-    (B, N, 2), mean (B, 2), scale (B,), normalised weights (B, N), enough (B,), ok (B,))``."""
+    """The fit of :func:`fit_ellipse` in normalised coordinates (B >= 1, arguments checked): ``(theta (B, 6), the
+    points' design (B, N, 3, 6, :func:`_design`), mean (B, 2), scale (B,), normalised weights (B, N), enough (B,),
+    ok (B,))``."""
     wd = _work_dtype(points.device)
     n = points.shape[1]
     p = torch.where(usable[..., None], points, torch.zeros_like(points)).to(wd)
@@ -294,9 +297,10 @@ def _fit_normalised(points: torch.Tensor, w_in: torch.Tensor, usable: torch.Tens
     wn = w / torch.where(enough, wsum, torch.ones_like(wsum))[:, None]
     wn = torch.where(enough[:, None], wn, torch.full_like(wn, 1.0 / max(1, n)))
     u, mean, scale = _normalise(p, wn)
-    theta, ok = _halir_flusser(u, wn)
-    theta = _gauss_newton(theta, u, wn, refine_iters, None if robust_px is None else float(robust_px) / scale[:, None])
-    return theta, u, mean, scale, wn, enough, ok
+    zs = _design(u)
+    theta, ok = _halir_flusser(zs, wn)
+    theta = _gauss_newton(theta, zs, wn, refine_iters, None if robust_px is None else float(robust_px) / scale[:, None])
+    return theta, zs, mean, scale, wn, enough, ok
 
 
 def fit_conic(points: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor, *, refine_iters: int = 3,
@@ -378,11 +382,11 @@ def fit_ellipse(
                           torch.zeros(0, dtype=torch.long, device=dev))
     wd = _work_dtype(dev)
     n_used = usable.sum(-1)
-    theta, u, mean, scale, wn, enough, ok = _fit_normalised(points, w_in, usable, n_used, int(refine_iters),
+    theta, zs, mean, scale, wn, enough, ok = _fit_normalised(points, w_in, usable, n_used, int(refine_iters),
                                                             robust_px, min_points)
     params_u, _, real = _centre_and_axes(theta)
     # residuals and the centre's standard error, in normalised units, then px
-    r, jac = _sampson_jacobian(theta, u)
+    r, jac = _sampson_jacobian(theta, zs)
     r = torch.where(usable, r, torch.zeros_like(r))
     rms = torch.sqrt((wn * r.square()).sum(-1))
     n_eff = 1.0 / wn.square().sum(-1).clamp_min(torch.finfo(wd).tiny)
@@ -501,7 +505,7 @@ def sampson_distance(conic: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     if points.dim() != 3 or points.shape[-1] != 2 or points.shape[0] != conic.shape[0]:
         raise ValueError(f"points must have shape (B, N, 2) with B = {conic.shape[0]}, got {tuple(points.shape)}")
     check_same_device(conic=conic, points=points)
-    return _sampson(conic, points)
+    return _sampson(conic, _design(points))
 
 
 class EllipseFitter(nn.Module):
