@@ -343,6 +343,14 @@ def _trimmed_mean_factor(window: int, trim: int) -> float:
     return float(s.var() * window)
 
 
+def _bounded_int(value: object, name: str, lo: int, hi: int) -> int:
+    """An int in [lo, hi] (TypeError for another type, ValueError outside)."""
+    v = int(check_number(value, name, minimum=lo, integer=True))
+    if v > hi:
+        raise ValueError(f"{name} must be <= {hi}, got {v}")
+    return v
+
+
 class OnlineChangeDetector:
     """Camera change detection on frames as they arrive (a live camera).
 
@@ -355,12 +363,18 @@ class OnlineChangeDetector:
     frames since the last change) holds ``2 * window`` of them: ``d`` = the
     trimmed mean of the last ``window`` valid frames (the ``trim`` largest and
     smallest values dropped) minus the mean of the stretch's frames before
-    them (up to ``history - window``). A change is raised where, in any
-    channel, ``|d| > max(n_sigma * scale_d, floor * min_step)``: ``scale_d``
-    is the spread of ``d`` measured on the stream itself (1.4826 MAD of the
-    last ``pool`` values of ``d``, refreshed every ``refresh`` valid frames,
-    so vibration and the noise level of the day are in it), never below a
-    quarter of its white-noise value. A short excursion of up to ``trim``
+    them (up to ``history - window``). The same statistic is formed with the
+    last ``window + 1`` … ``window + extend`` valid frames as the right part
+    (same ``trim``), so a step close to the threshold that the test misses
+    when the window has just filled is decided by the tests of the next
+    ``extend`` frames, which see more frames of the new pose against a left
+    part that holds none of them. A change is raised where, for any of these
+    lengths and in any channel, ``|d| > max(n_sigma * scale_d, floor *
+    min_step)``: ``scale_d`` is the spread of that ``d`` measured on the
+    stream itself (1.4826 MAD of its last ``pool`` values, refreshed every
+    ``refresh`` valid frames, so vibration and the noise level of the day
+    are in it), never below a quarter of its white-noise value. A short
+    excursion of up to ``trim``
     frames (a disk partly hidden for a moment) moves the trimmed mean
     little; a lasting step of ``min_step`` moves it by ``min_step``; the
     ``guard`` measured frames on either side of a frame without a
@@ -372,9 +386,10 @@ class OnlineChangeDetector:
     A change's frame is located by a least-squares step fit over the test
     window (the first frame used with the new pose), its size is the median of
     the new stretch so far minus the median of the previous stretch. It is
-    raised at the latest ``window - 1 + guard`` valid frames after the change
-    (:attr:`latency`), a large step sooner (once ``trim + 1`` frames show
-    it). After a change the detector is blind for ``2 * window - 1`` valid
+    raised ``window - 1 + guard`` valid frames after the change
+    (:attr:`latency`) once the test window is filled with its new pose, a
+    large step sooner (once ``trim + 1`` frames show it), one close to the
+    threshold up to ``extend`` frames later. After a change the detector is blind for ``2 * window - 1`` valid
     frames (a stretch of its own must build up).
 
     Args:
@@ -398,41 +413,49 @@ class OnlineChangeDetector:
         guard: rows not used before and after each row without a
             measurement (a disk going out of view or coming back is found
             off-centre while partly hidden).
+        extend: longer right parts tested besides the window (``window + 1``
+            … ``window + extend`` frames), 0 to ``window``.
     """
 
     def __init__(self, window: int = 10, n_sigma: float = 6.0, min_step: Sequence[float] = (0.05, 0.5, 0.5),
                  min_segment: int = 3, noise: Optional[Sequence[float]] = None,
                  scale: Optional[Sequence[float]] = None, warmup: Optional[int] = None,
                  history: Optional[int] = None, mm_per_px: float = math.nan, trim: Optional[int] = None,
-                 floor: float = 0.5, refresh: int = 256, pool: int = 4096, guard: int = 2) -> None:
+                 floor: float = 0.5, refresh: int = 256, pool: int = 4096, guard: int = 2,
+                 extend: int = 2) -> None:
         self.window, self.n_sigma, self.min_step, self.min_segment = _params(window, n_sigma, min_step, min_segment)
         self.warmup = 4 * self.window if warmup is None else int(
             check_number(warmup, "warmup", minimum=2 * self.window, integer=True))
         self.history = max(10 * self.window, self.warmup) if history is None else int(
             check_number(history, "history", minimum=3 * self.window, integer=True))
-        self.trim = (self.window - 1) // 3 if trim is None else int(
-            check_number(trim, "trim", minimum=0, maximum=(self.window - 1) // 2, integer=True))
+        self.trim = (self.window - 1) // 3 if trim is None else _bounded_int(trim, "trim", 0, (self.window - 1) // 2)
         self.floor = float(check_number(floor, "floor", minimum=0.0))
         self.refresh = int(check_number(refresh, "refresh", minimum=1, integer=True))
         self.pool = int(check_number(pool, "pool", minimum=16, integer=True))
         self.guard = int(check_number(guard, "guard", minimum=0, integer=True))
+        self.extend = _bounded_int(extend, "extend", 0, self.window)
+        self._lengths = self.window + np.arange(self.extend + 1)  # right-part lengths tested
         if scale is not None and noise is None:
             raise ValueError("scale needs noise as well (see noise_scales)")
         self._noise0 = None if noise is None else np.asarray(noise, np.float64).reshape(3)
         self._scale0 = None if scale is None else np.asarray(scale, np.float64).reshape(3)
-        self._vfac = _trimmed_mean_factor(self.window, self.trim)
+        self._vfac = np.array([_trimmed_mean_factor(int(n), self.trim) for n in self._lengths])
         self.mm_per_px = float(mm_per_px)
         self.reset()
 
     @property
     def latency(self) -> int:
-        """The bound, in valid frames after the change's frame, by which a change is raised."""
+        """Valid frames after a change's frame by which it is raised once the full test window shows it.
+
+        A step close to the threshold that this test misses is decided by
+        the longer right parts, up to :attr:`extend` frames later.
+        """
         return self.window - 1 + self.guard
 
     @property
     def noise(self) -> Optional[Tuple[np.ndarray, np.ndarray]]:
-        """``(noise, scale)`` in use (scale: of ``d`` with a full left part), None during the warm-up."""
-        return None if self._noise is None else (self._noise.copy(), self._scale.copy())
+        """``(noise, scale)`` in use (scale: of ``d`` over ``window`` frames with a full left part), None during the warm-up."""
+        return None if self._noise is None else (self._noise.copy(), self._scale[0].copy())
 
     def reset(self) -> None:
         """Forget everything seen (keeps given scales)."""
@@ -445,22 +468,23 @@ class OnlineChangeDetector:
         self._t = np.zeros(0)            # their times
         self._len = 0                    # rows in the current stretch
         self._rows = 0                   # valid rows seen
-        self._d = np.zeros((0, 3))       # the last ``pool`` values of d (full-left scale)
+        self._d = np.zeros((0, self.extend + 1, 3))  # the last ``pool`` values of d per length (full-left scale)
         self._n = 0
         self._since_bad = self.guard + 1
         self._held = (np.zeros((0, 3)), np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, np.int64), np.zeros(0))
         self.changes: List[CameraChange] = []
 
-    def _white(self, nl: Union[int, np.ndarray, None] = None) -> np.ndarray:
-        """White-noise standard deviation of ``d`` (per channel; per left length ``nl``)."""
-        nl = self.history - self.window if nl is None else nl
-        f = np.sqrt(self._vfac / self.window + 1.0 / np.asarray(nl, np.float64))
+    def _white(self, nl: Optional[np.ndarray] = None) -> np.ndarray:
+        """White-noise standard deviation of ``d``: (lengths, 3); (n, lengths, 3) for left lengths ``nl`` (n, lengths)."""
+        nl = self.history - self._lengths if nl is None else nl
+        f = np.sqrt(self._vfac / self._lengths + 1.0 / np.asarray(nl, np.float64))
         return np.multiply.outer(f, self._noise)
 
     def _from_offline(self, scale: np.ndarray) -> np.ndarray:
         """The scale of ``d`` from that of the two-window median difference (:func:`noise_scales`)."""
-        ratio = self._white() / (_MEDIAN_SE * self._noise * math.sqrt(2.0 / self.window))
-        return np.maximum(scale * ratio, 0.25 * self._white())
+        white = self._white()
+        ratio = white / (_MEDIAN_SE * self._noise * math.sqrt(2.0 / self.window))
+        return np.maximum(scale * ratio, 0.25 * white)
 
     def update(self, camera, valid=None, frame=None, time_s=None) -> List[CameraChange]:
         """Feed rows (T, 3) or one row (3,); returns the changes they raise.
@@ -560,6 +584,26 @@ class OnlineChangeDetector:
         self._x, self._f, self._t = self._x[k:], self._f[k:], self._t[k:]
         self._len = len(self._x)
 
+    def _statistic(self, X: np.ndarray, j: np.ndarray, idx: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """d at rows ``j`` of X (stretch indices ``idx``) per right-part length: d, its scale factor, tested.
+
+        All three are (n, lengths, ...): ``d`` (n, lengths, 3), the factor by
+        which the spread of ``d`` exceeds its full-left value (a shorter
+        left part) (n, lengths, 3), and whether the stretch is long enough
+        for that length (``window`` rows on the left at least) (n, lengths).
+        """
+        w, L = self.window, self._lengths
+        tested = idx[:, None] >= w - 1 + L[None, :]
+        nl = np.clip(idx[:, None] + 1 - L[None, :], 1, self.history - L[None, :])
+        cs = np.concatenate([np.zeros((1, 3)), np.cumsum(X, axis=0)])
+        start = np.maximum(j[:, None] - L[None, :] + 1, 0)  # first row of the right part in X
+        left = (cs[start] - cs[np.maximum(start - nl, 0)]) / nl[..., None]
+        d = np.empty((len(j), len(L), 3))
+        for m, n in enumerate(L):
+            win = np.lib.stride_tricks.sliding_window_view(X, int(n), axis=0)[np.maximum(j - n + 1, 0)]  # (n, 3, len)
+            d[:, m] = np.sort(win, axis=-1)[..., self.trim:n - self.trim].mean(axis=-1) - left[:, m]
+        return d, self._white(nl) / self._white(), tested
+
     def _scan(self, x: np.ndarray, f: np.ndarray, t: np.ndarray) -> Tuple[int, Optional[CameraChange]]:
         """Test the rows x (appended to the stretch) up to the first alarm; returns (rows used, change)."""
         w = self.window
@@ -572,17 +616,12 @@ class OnlineChangeDetector:
         used = len(x)
         if test.any():
             j = np.arange(n0, len(X))[test]  # positions in X
-            nl = np.minimum(idx[test] + 1 - w, self.history - w)
-            cs = np.concatenate([np.zeros((1, 3)), np.cumsum(X, axis=0)])
-            left = (cs[j - w + 1] - cs[j - w + 1 - nl]) / nl[:, None]
-            win = np.lib.stride_tricks.sliding_window_view(X, w, axis=0)[j - w + 1]  # (n, 3, w)
-            right = np.sort(win, axis=-1)[..., self.trim:w - self.trim].mean(axis=-1)
-            d = right - left
-            full = self._white(nl) / self._white()  # the scale grows as the left part shortens
+            d, full, tested = self._statistic(X, j, idx[test])
             thr = np.maximum(self.n_sigma * full * self._scale, self.floor * self.min_step)
-            hit = np.flatnonzero(np.any(np.abs(d) > thr, axis=1))
+            hit = np.flatnonzero(np.any((np.abs(d) > thr) & tested[..., None], axis=(1, 2)))
             stop = len(d) if hit.size == 0 else int(hit[0]) + 1
-            self._d = np.concatenate([self._d, d[:stop] / full[:stop]])[-self.pool:]
+            every = tested[:stop].all(axis=1)  # rows where each length is tested feed the spreads
+            self._d = np.concatenate([self._d, (d[:stop] / full[:stop])[every]])[-self.pool:]
             if hit.size:
                 p = int(j[hit[0]])  # alarm row in X
                 used = p - n0 + 1
@@ -595,7 +634,7 @@ class OnlineChangeDetector:
     def _raise(self, X: np.ndarray, F: np.ndarray, T: np.ndarray) -> CameraChange:
         w, n = self.window, len(X)
         # The alarm comes once the test window shows the step: it lies among the window's rows (or just before).
-        k = _locate(X, self._noise, max(0, n - 3 * w), n, max(1, n - w - self.trim), n - 1)
+        k = _locate(X, self._noise, max(0, n - 3 * w), n, max(1, n - w - max(self.trim, self.extend)), n - 1)
         size = np.median(X[k:], axis=0) - np.median(X[:k], axis=0)
         se = _MEDIAN_SE * self._noise * math.sqrt(1.0 / k + 1.0 / (n - k))
         change = self._change(int(F[k]), float(T[k]), size, int(F[-1]), se)

@@ -129,3 +129,46 @@ def test_online_matches_offline_on_a_measured_run_and_skips_invalid():
     assert got[0].reported_at - 55 <= det.latency + 1 + 2 * det.guard  # the unused rows lengthen the wait
     det.reset()
     assert det.changes == []
+
+
+def _alternating_steps(sigma_deg: float, n_steps: int = 200, gap: int = 150, step_deg: float = 0.05, seed: int = 1):
+    """White noise with rotation steps of ``step_deg`` every ``gap`` rows, alternately up and back: (x, step rows)."""
+    g = np.random.default_rng(seed)
+    x = g.normal(size=(gap * (n_steps + 1), 3)) * np.array([sigma_deg, 0.02, 0.02])
+    at = np.arange(1, n_steps + 1) * gap
+    for j, f in enumerate(at):
+        x[f:, 0] += step_deg if j % 2 == 0 else -step_deg
+    return x, at
+
+
+def _report_delays(det: OnlineChangeDetector, x: np.ndarray, at: np.ndarray, gap: int) -> np.ndarray:
+    rep = np.array([c.reported_at for c in det.update(x)])
+    out = []
+    for f in at:
+        h = np.flatnonzero((rep >= f) & (rep < f + gap))
+        out.append(rep[h[0]] - f if h.size else gap)
+    return np.array(out)
+
+
+def test_longer_right_parts_decide_steps_close_to_the_threshold():
+    """Steps of min_step at a noise where the window test alone misses some when the window has just filled."""
+    x, at = _alternating_steps(0.016)
+    noise = (0.016, 0.02, 0.02)
+    det = OnlineChangeDetector(noise=noise)
+    assert det.extend == 2
+    late = _report_delays(det, x, at, 150)
+    assert late.max() <= det.latency + det.extend, late.max()
+    assert (late > det.latency).any()  # some are decided by the longer parts, after the window test's bound
+    only_window = _report_delays(OnlineChangeDetector(noise=noise, extend=0), x, at, 150)
+    assert only_window.max() > det.latency + det.extend  # without them, some are reported later still
+    assert len(det.changes) == len(at)  # one change per step, none in between
+
+
+def test_online_parameters_are_checked():
+    with pytest.raises(ValueError, match="extend"):
+        OnlineChangeDetector(window=10, extend=11)
+    with pytest.raises(TypeError, match="extend"):
+        OnlineChangeDetector(extend=1.5)
+    with pytest.raises(ValueError, match="trim"):
+        OnlineChangeDetector(window=10, trim=5)
+    assert OnlineChangeDetector(window=10, trim=4).trim == 4
