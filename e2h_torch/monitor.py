@@ -137,7 +137,9 @@ class TrackLog:
     """``tracks.csv``, appended a batch at a time (one ``write`` of whole rows).
 
     The header is written when the file is new; an existing file must have
-    the same header.
+    the same header. A background thread fsyncs the file every
+    ``fsync_every_s`` seconds after writes (the frame loop never waits for
+    the disk), and :meth:`close` once more.
     """
 
     def __init__(self, path: Union[str, os.PathLike], columns: Tuple[str, ...] = OUT_COLUMNS,
@@ -156,19 +158,31 @@ class TrackLog:
             os.write(self._fd, (header + "\n").encode())
         elif newline:
             os.write(self._fd, b"\n")
-        self._every = fsync_every_s
-        self._last = time.monotonic()
+        self._every = float(check_number(fsync_every_s, "fsync_every_s", minimum=0.0, strict=True))
+        self._dirty = threading.Event()
+        self._closing = threading.Event()
+        self._syncer = threading.Thread(target=self._sync, name="e2h-tracks-fsync", daemon=True)
+        self._syncer.start()
 
     def write(self, rows: List[Tuple[Any, ...]]) -> None:
         if not rows:
             return
         text = "".join(",".join(format_cell(v) for v in r) + "\n" for r in rows)
         os.write(self._fd, text.encode())
-        if time.monotonic() - self._last >= self._every:
-            os.fsync(self._fd)
-            self._last = time.monotonic()
+        self._dirty.set()
+
+    def _sync(self) -> None:
+        while not self._closing.wait(self._every):
+            if self._dirty.is_set():
+                self._dirty.clear()
+                try:
+                    os.fsync(self._fd)
+                except OSError:
+                    return
 
     def close(self) -> None:
+        self._closing.set()
+        self._syncer.join()
         if self._fd >= 0:
             os.fsync(self._fd)
             os.close(self._fd)
@@ -280,6 +294,12 @@ class Monitor:
         drop_frames: see :class:`~e2h_torch.io.stream.LiveSource` (default:
             drop frames when behind a live source or a real-time file).
         batch: most frames per detector batch.
+        queue_size: frames the decoding thread holds for the loop (default
+            ``2 * batch``: a batch being processed and as many arriving
+            meanwhile).
+        warm_up: run the detector on the source's first frame (a batch of
+            1 and one of ``batch``) before decoding starts, so the first
+            calls' one-off costs do not hold up the first frames.
         self_frames: frames (with both disks) of the ``"self"`` reference.
         align_s: seconds of frames for the offset estimate.
         target_timeout_s: stop with an error when the target (both disks) has
@@ -294,13 +314,16 @@ class Monitor:
     def __init__(self, source: Union[LiveSource, str, int, os.PathLike], reference: Union[str, os.PathLike, Track],
                  out: Union[str, os.PathLike, None] = None, *, offset: Optional[int] = None,
                  config: Optional[Mapping[str, Any]] = None, device: Union[str, torch.device] = "cpu",
-                 realtime: bool = False, drop_frames: Optional[bool] = None, batch: int = 8, self_frames: int = 30, align_s: float = 5.0,
+                 realtime: bool = False, drop_frames: Optional[bool] = None, batch: int = 8,
+                 queue_size: Optional[int] = None, warm_up: bool = True, self_frames: int = 30, align_s: float = 5.0,
                  target_timeout_s: float = 10.0, max_frames: Optional[int] = None,
                  duration_s: Optional[float] = None, webhook: Optional[str] = None, status: Optional[TextIO] = None,
                  echo: Optional[TextIO] = None, detector: Optional[Mapping[str, Any]] = None) -> None:
         self.cfg = dict(config) if config is not None else load_config()
         self.device = torch.device(device)
         self.batch = int(check_number(batch, "batch", minimum=1, integer=True))
+        if queue_size is not None:
+            check_number(queue_size, "queue_size", minimum=1, integer=True)
         self.self_frames = int(check_number(self_frames, "self_frames", minimum=1, integer=True))
         self.align_s = float(check_number(align_s, "align_s", minimum=0.0, strict=True))
         self.target_timeout_s = float(check_number(target_timeout_s, "target_timeout_s", minimum=0.0, strict=True))
@@ -321,14 +344,16 @@ class Monitor:
         else:
             ref_track, self.reference_name = self._load_reference(Path(reference)), str(reference)
         self.reference_track = ref_track
-        self.source = source if isinstance(source, LiveSource) else LiveSource(source, realtime=realtime,
-                                                                                    drop_frames=drop_frames)
-        self.source.start()
-        info = self.source.info
+        self.source = source if isinstance(source, LiveSource) else LiveSource(
+            source, realtime=realtime, drop_frames=drop_frames,
+            queue_size=2 * self.batch if queue_size is None else int(queue_size))
+        info = self.source.open()
         self.image_size = (info.height, info.width)
         self._check_reference_size()
         self.center = image_center(info.height, info.width)
         self.detector = FiducialDetector.from_config(self.cfg).to(self.device).eval()
+        if warm_up and self.source.first_image is not None:
+            self._warm_up(self.source.first_image)
         kw = dict(detector or {})
         kw.setdefault("mm_per_px", self.calibration.mm_per_px)
         self.changes = OnlineChangeDetector(**kw)
@@ -352,6 +377,13 @@ class Monitor:
         self._lat: Deque[float] = deque(maxlen=64)
         self._t_start = time.monotonic()
         self._fps_clock: Deque[float] = deque(maxlen=64)
+
+    def _warm_up(self, image: np.ndarray) -> None:
+        """Run the detector on batches of 1 and ``batch`` copies of ``image`` (H, W, 3) uint8; results unused."""
+        x = torch.from_numpy(image).permute(2, 0, 1)[None].to(self.device)
+        with torch.inference_mode():
+            for n in sorted({1, self.batch}):
+                self.detector(x.expand(n, -1, -1, -1).contiguous())
 
     # ------------------------------------------------------------------ reference
     def _load_reference(self, path: Path) -> Track:
@@ -487,31 +519,31 @@ class Monitor:
         for f in lfs:
             self._arrival[f.frame] = f.arrival
         changes = self.changes.update(cam_np, valid.numpy(), frame=frames.numpy(), time_s=times.numpy())
-        now = time.monotonic()
-        rows, results = [], []
         vnp = valid.numpy()
-        for i, f in enumerate(lfs):
-            if vnp[i]:
-                self._stretch.append(cam_np[i])
-            corr = np.median(np.array(self._stretch), axis=0) if self._stretch else np.zeros(3)
-            c = torch.from_numpy(corr)
-            cr, cb = correct_points(red[i:i + 1], blue[i:i + 1], c, self.center)
-            cr, cb = cr[0].numpy(), cb[0].numpy()
-            th = math.degrees(math.atan2(cr[1] - cb[1], cr[0] - cb[0])) if bool(found[i].all()) else math.nan
-            lat = now - f.arrival
-            self._lat.append(lat)
-            cam_i = cam_np[i] if vnp[i] else np.full(3, np.nan)
-            results.append(FrameResult(f.frame, f.time_s, lat, red[i].numpy(), blue[i].numpy(), found[i].numpy(),
-                                       cam_i, corr, cr, cb))
-            rows.append((f.frame, f.time_s, cr[0], cr[1], cb[0], cb[1], float(radius[i, 0]), float(radius[i, 1]), th,
-                         bool(found[i, 0]), bool(found[i, 1]), float(red[i, 0]), float(red[i, 1]), float(blue[i, 0]),
-                         float(blue[i, 1]), corr[0], corr[1], corr[2], lat))
+        # Per frame: the median of the stretch's last (up to 100) measured transforms so far.
+        stretch = np.concatenate([np.asarray(self._stretch).reshape(-1, 3), cam_np[vnp]])
+        ends = len(self._stretch) + np.cumsum(vnp)
+        corr = np.zeros((len(lfs), 3))
+        for i, e in enumerate(ends):
+            if e:
+                corr[i] = np.median(stretch[max(0, e - self._stretch.maxlen):e], axis=0)
+        self._stretch.extend(cam_np[vnp])
+        cr_t, cb_t = correct_points(red, blue, torch.from_numpy(corr), self.center)
+        d = cr_t - cb_t
+        theta = torch.where(found.all(1), torch.rad2deg(torch.atan2(d[:, 1], d[:, 0])), math.nan).numpy()
+        cr, cb = cr_t.numpy(), cb_t.numpy()
+        raw_r, raw_b, rad, fnd = red.numpy(), blue.numpy(), radius.numpy(), found.numpy()
+        cam_out = np.where(vnp[:, None], cam_np, np.nan)
+        now = time.monotonic()
+        lat = [now - f.arrival for f in lfs]
+        self._lat.extend(lat)
+        self._fps_clock.extend([now] * len(lfs))
         if self.tracks is not None:
-            self.tracks.write(rows)
-        for f in lfs:
-            self._fps_clock.append(now)
+            self.tracks.write([(f.frame, f.time_s, *cr[i], *cb[i], *rad[i], theta[i], *fnd[i], *raw_r[i], *raw_b[i],
+                                *corr[i], lat[i]) for i, f in enumerate(lfs)])
         self.processed += len(lfs)
-        yield from results
+        for i, f in enumerate(lfs):
+            yield FrameResult(f.frame, f.time_s, lat[i], raw_r[i], raw_b[i], fnd[i], cam_out[i], corr[i], cr[i], cb[i])
         for ch in changes:
             # The new pose starts at the change: the correction follows from there.
             self._stretch.clear()
@@ -537,6 +569,8 @@ class Monitor:
         seen_target = False
         reason = "source ended"
         try:
+            self.source.start()
+            self._t_start = time.monotonic()
             while True:
                 if self._should_stop():
                     reason = "stopped" if self._stop.is_set() else "limit reached"

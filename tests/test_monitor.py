@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 
+from e2h_torch.changes import OnlineChangeDetector
 from e2h_torch.config import load_config
 from e2h_torch.io import write_video
 from e2h_torch.monitor import OUT_COLUMNS, Event, FrameResult, Monitor
@@ -83,7 +84,9 @@ def test_watch_stream_bump_gives_one_event_within_the_window(tmp_path, cfg_file,
     changes = [e for e in ev if e["event"] == "camera_change"]
     assert len(changes) == 1, ev
     c = changes[0]
-    assert abs(c["frame"] - BUMP_FRAME) <= 1 and 0 <= c["latency_frames"] <= 10 - 1
+    window = OnlineChangeDetector().window
+    assert abs(c["frame"] - BUMP_FRAME) <= 1 and 0 <= c["latency_frames"] <= window - 1
+    assert BUMP_FRAME <= c["reported_at_frame"] <= BUMP_FRAME + window - 1  # counted from the bump itself
     assert c["dx_px"] == pytest.approx(BUMP[1], abs=0.15) and c["dy_px"] == pytest.approx(BUMP[2], abs=0.15)
     assert c["dx_mm"] == pytest.approx(c["dx_px"] * 1.125) and c["se_dx_px"] > 0 and c["latency_s"] >= 0
     assert [e["event"] for e in ev][0] == "reference" and ev[-1]["event"] == "stopped"
@@ -100,16 +103,21 @@ def test_watch_stream_bump_gives_one_event_within_the_window(tmp_path, cfg_file,
     assert abs((raw_x[-1] - raw_x[0]) - BUMP[1]) < 0.2 and abs(x_red[-1] - x_red[0]) < 0.2
 
 
-def test_interrupted_stream_reconnects(tmp_path, bumped):
-    with MJPEGServer(bumped[:50], per_connection=30, period_s=0.02) as srv:
-        src = LiveSource(srv.url, open_timeout=5.0, max_backoff=0.5, drop_frames=False)
-        summary = Monitor(src, "self", tmp_path, config=CFG, max_frames=50).run()
-    assert summary["frames"] == 50 and summary["dropped"] == 0 and summary["gaps"] >= 1
+def test_interrupted_stream_reconnects(tmp_path, cfg_file, bumped):
+    """``watch`` on a camera that hangs up after 30 frames and refuses connections for 1 s: one gap, no crash."""
+    with MJPEGServer(bumped[:50], per_connection=30, period_s=0.02, outage_s=1.0) as srv:
+        res = watch(srv.url, "--reference", "self", "--out", tmp_path, "--config", cfg_file, "--max-frames", 50,
+                    "--no-drop", timeout=300)
+        refused, connections = srv.refused, srv.connections
+    assert res.returncode == 0, res.stderr
+    assert refused >= 1 and connections == 2  # tried during the outage, back on the second connection
     ev = events(tmp_path / "events.jsonl")
     gaps = [e for e in ev if e["event"] == "stream_gap"]
-    assert len(gaps) >= 1 and gaps[0]["after_frame"] == 29 and gaps[0]["gap_s"] >= 0
+    assert len(gaps) == 1 and gaps[0]["after_frame"] == 29
+    assert gaps[0]["attempts"] >= 2 and gaps[0]["gap_s"] >= 1.0
     stop = ev[-1]
     assert stop["event"] == "stopped" and stop["frames"] == 50 and stop["reason"] == "limit reached"
+    assert stop["gaps"] == 1 and stop["dropped"] == 0
     rows = lines(tmp_path / "tracks.csv")
     assert len(rows) == 1 + 50 and [int(r.split(",")[0]) for r in rows[1:]] == list(range(50))
 
@@ -126,11 +134,13 @@ def test_kill_9_leaves_whole_lines_and_appending_keeps_them(tmp_path, cfg_file):
         assert proc.poll() is None, "watch ended by itself"
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(30)
-    for path, check in ((csv, lambda r: len(r.split(",")) == len(OUT_COLUMNS)),
+    for path, check in ((csv, lambda r: len([float(v) for v in r.split(",")]) == len(OUT_COLUMNS)),
                         (tmp_path / "events.jsonl", lambda r: isinstance(json.loads(r), dict))):
         data = path.read_bytes()
         assert data.endswith(b"\n"), path
-        assert all(check(r) for r in data.decode().splitlines()), path
+        body = data.decode().splitlines()[1 if path == csv else 0:]
+        assert body and all(check(r) for r in body), path
+    assert json.loads(lines(tmp_path / "events.jsonl")[0])["event"] == "reference"
     before = csv.read_bytes()
     assert len(before.splitlines()) >= 60
     video = tmp_path / "run.mp4"
@@ -283,3 +293,20 @@ def test_bad_input_one_line_error(tmp_path, cfg_file, case, capsys):
     assert expect in err[0]
     if case == "no_target":
         assert time.monotonic() - t0 < 60
+
+
+def test_monitor_warms_up_before_decoding_starts(tmp_path, bumped):
+    """Construction opens the source and warms the detector up; decoding starts with the iteration."""
+    video = tmp_path / "bumped.mp4"
+    write_video(video, bumped, fps=10.0, crf=12)
+    mon = Monitor(video, "self", None, config=CFG, realtime=True, batch=3, self_frames=5)
+    assert mon.source.queue_size == 6 and mon.source.first_image.shape == (180, 320, 3)
+    time.sleep(0.3)
+    assert mon.source.decoded == 0  # the file's clock has not started
+    first = next(i for i in mon if isinstance(i, FrameResult))
+    assert first.frame == 0 and mon.source.decoded >= 1
+    mon.close()
+    src = LiveSource(video, queue_size=5)
+    mon = Monitor(src, "self", None, config=CFG, warm_up=False, max_frames=40)
+    assert mon.source is src and src.queue_size == 5
+    assert mon.run()["frames"] == 40

@@ -28,20 +28,27 @@ class MJPEGServer:
     """``multipart/x-mixed-replace`` JPEG frames on 127.0.0.1, as IP cameras serve them.
 
     Each connection gets ``per_connection`` frames (then the server hangs up:
-    the stream is interrupted), continuing where the previous one stopped.
-    With ``loop`` the frames are served again from the first, without end
-    (a camera that keeps sending, however slowly the reader gets through them).
+    the stream is interrupted), continuing where the previous one stopped;
+    for ``outage_s`` seconds after a hang-up, connections are refused with
+    HTTP 503 (the camera is down). With ``loop`` the frames are served again
+    from the first, without end (a camera that keeps sending, however slowly
+    the reader gets through them).
     """
 
     def __init__(self, frames: torch.Tensor, per_connection: int = 10 ** 9, period_s: float = 0.01,
-                 loop: bool = False) -> None:
+                 loop: bool = False, outage_s: float = 0.0) -> None:
         self.jpegs = [cv2.imencode(".jpg", cv2.cvtColor(f.permute(1, 2, 0).numpy(), cv2.COLOR_RGB2BGR),
                                    [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes() for f in frames]
-        self.next, self.connections = 0, 0
+        self.next, self.connections, self.refused = 0, 0, 0
+        self.down_until = 0.0
         server = self
 
         class Handler(http.server.BaseHTTPRequestHandler):
             def do_GET(self):
+                if time.monotonic() < server.down_until:
+                    server.refused += 1
+                    self.send_error(503)
+                    return
                 server.connections += 1
                 self.send_response(200)
                 self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
@@ -59,6 +66,7 @@ class MJPEGServer:
                         time.sleep(period_s)
                 except (BrokenPipeError, ConnectionResetError):
                     pass
+                server.down_until = time.monotonic() + outage_s
 
             def log_message(self, *args):
                 pass
@@ -216,3 +224,26 @@ def test_http_mjpeg_without_dropping_holds_the_stream_back():
                     got.append(item)
                     time.sleep(0.05)  # a consumer far slower than the server
     assert [f.frame for f in got] == list(range(12)) and src.dropped == 0
+
+
+def test_open_then_start_decodes_nothing_before_start(tmp_path):
+    """``open`` gives the size and the first frame; a real-time file's clock starts at ``start``: nothing dropped."""
+    from e2h_torch.io import write_video
+
+    video = tmp_path / "run.mp4"
+    frames = render(20)
+    write_video(video, frames, fps=40.0)
+    src = LiveSource(video, realtime=True, queue_size=2)
+    info = src.open()
+    assert (info.width, info.height) == (320, 180) and src.first_image.shape == (180, 320, 3)
+    assert np.abs(src.first_image.astype(int) - frames[0].permute(1, 2, 0).numpy().astype(int)).mean() < 4.0
+    time.sleep(0.5)  # 20 frames of the file's time: all would be gone past a queue of 2 had decoding started
+    assert src.decoded == 0
+    with src:
+        got = [item for item in src]
+    assert [f.frame for f in got] == list(range(20)) and src.dropped == 0
+    assert np.array_equal(got[0].image, src.first_image)
+    with pytest.raises(StreamError, match="closed"):
+        src.start()
+    with pytest.raises(ValueError, match="decode_threads"):
+        LiveSource(video, decode_threads=-1)

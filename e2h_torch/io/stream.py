@@ -17,6 +17,14 @@ A file played as fast as it decodes loses nothing: the decoder waits.
 then held back by its socket: nothing is lost, latency grows while the
 consumer is behind), for recordings served as streams and for tests.
 
+Opening and decoding are two steps: :meth:`LiveSource.open` opens the source
+and decodes its first frame (:attr:`LiveSource.info`, :attr:`LiveSource.first_image`),
+:meth:`LiveSource.start` starts the decoding thread (opening first if needed),
+so a consumer can get ready (e.g. warm a detector up on the first frame)
+before frames start to arrive. Decoding uses one FFmpeg thread by default
+(``decode_threads``): it then takes a few ms of one core per 720p frame and
+leaves the other cores to the consumer's own threads.
+
 A live stream that breaks or ends is reopened with exponential backoff
 (0.5 s doubling up to ``max_backoff``); the consumer receives a
 :class:`StreamGap` saying when it was lost, when it came back, and why.
@@ -140,9 +148,12 @@ class LiveSource:
             make the decoder wait for the consumer (False); default True for
             a live source and a file played in real time, False for a file
             played as fast as it decodes.
+        decode_threads: FFmpeg decoding threads (0: FFmpeg's choice, one per
+            core and more, which adds frames of delay and competes with the
+            consumer's threads).
 
     Raises:
-        StreamError: on :meth:`start` (or ``with``): the source cannot be
+        StreamError: on :meth:`open` / :meth:`start` (or ``with``): the source cannot be
             opened, it has no video stream, or gives no frame within
             ``open_timeout``; TypeError for a source of the wrong type.
 
@@ -155,7 +166,7 @@ class LiveSource:
 
     def __init__(self, source: Union[str, int, os.PathLike], *, realtime: bool = False, queue_size: int = 8,
                  reconnect: bool = True, open_timeout: float = 5.0, max_backoff: float = 10.0,
-                 drop_frames: Optional[bool] = None) -> None:
+                 drop_frames: Optional[bool] = None, decode_threads: int = 1) -> None:
         self.url, self.kind, self._open_kw = _describe(source)
         self.source = str(source)
         self.realtime = bool(realtime)
@@ -164,6 +175,7 @@ class LiveSource:
         self.open_timeout = float(check_number(open_timeout, "open_timeout", minimum=0.0, strict=True))
         self.max_backoff = float(check_number(max_backoff, "max_backoff", minimum=0.0, strict=True))
         self.drops = (self.kind != "file" or self.realtime) if drop_frames is None else bool(drop_frames)
+        self.decode_threads = int(check_number(decode_threads, "decode_threads", minimum=0, integer=True))
         self.dropped = 0
         self.decoded = 0
         self.gaps = 0
@@ -173,6 +185,8 @@ class LiveSource:
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
         self._container = None
+        self._pending: Optional[Tuple[Any, Any]] = None  # (first frame, decoder) opened, not yet decoding
+        self.first_image: Optional[np.ndarray] = None
         self._t0 = 0.0
 
     # ------------------------------------------------------------------ opening
@@ -188,13 +202,21 @@ class LiveSource:
             c.close()
             raise StreamError(f"{self.source} has no video stream")
         s = c.streams.video[0]
-        s.thread_type = "AUTO"
+        if self.decode_threads == 1:
+            s.codec_context.thread_count = 1
+        else:
+            s.thread_type = "AUTO"
+            s.codec_context.thread_count = self.decode_threads
         return c
 
-    def start(self) -> "LiveSource":
-        """Open the source (errors are raised here) and start decoding."""
-        if self._thread is not None:
-            return self
+    def open(self) -> StreamInfo:
+        """Open the source and decode its first frame (errors are raised here); decoding waits for :meth:`start`.
+
+        Sets :attr:`info` and :attr:`first_image` ((H, W, 3) uint8 RGB, the
+        frame that :meth:`start` delivers first). Idempotent.
+        """
+        if self.info is not None:
+            return self.info
         self._container = self._open()
         frames = self._container.decode(video=0)
         try:
@@ -207,7 +229,19 @@ class LiveSource:
             raise StreamError(f"{self.source}: no frame decoded: {str(exc).splitlines()[0] if str(exc) else exc!r}") from None
         s = self._container.streams.video[0]
         fps = float(s.average_rate) if s.average_rate else 0.0
+        self.first_image = first.to_ndarray(format="rgb24")
         self.info = StreamInfo(self.source, self.kind, int(first.width), int(first.height), fps)
+        self._pending = (first, frames)
+        return self.info
+
+    def start(self) -> "LiveSource":
+        """Open the source if :meth:`open` was not called (errors are raised here) and start decoding."""
+        if self._thread is not None:
+            return self
+        self.open()
+        if self._pending is None:
+            raise StreamError(f"{self.source}: the source was closed")
+        (first, frames), self._pending = self._pending, None
         self._t0 = time.monotonic()
         self._thread = threading.Thread(target=self._run, args=(first, frames), name="e2h-live-decode", daemon=True)
         self._thread.start()
@@ -344,6 +378,7 @@ class LiveSource:
         t, self._thread = self._thread, None
         if t is not None:
             t.join(timeout=5.0)
+        self._pending = None
         self._close_container()
         self._thread = None
 
