@@ -351,12 +351,12 @@ class Monitor:
         self.image_size = (info.height, info.width)
         self._check_reference_size()
         self.center = image_center(info.height, info.width)
-        self.detector = FiducialDetector.from_config(self.cfg).to(self.device).eval()
-        if warm_up and self.source.first_image is not None:
-            self._warm_up(self.source.first_image)
         kw = dict(detector or {})
         kw.setdefault("mm_per_px", self.calibration.mm_per_px)
         self.changes = OnlineChangeDetector(**kw)
+        self.detector = FiducialDetector.from_config(self.cfg).to(self.device).eval()
+        if warm_up and self.source.first_image is not None:
+            self._warm_up(self.source.first_image)
         self.out = None if out is None else Path(out)
         self.events: Optional[EventLog] = None
         self.tracks: Optional[TrackLog] = None
@@ -379,11 +379,18 @@ class Monitor:
         self._fps_clock: Deque[float] = deque(maxlen=64)
 
     def _warm_up(self, image: np.ndarray) -> None:
-        """Run the detector on batches of 1 and ``batch`` copies of ``image`` (H, W, 3) uint8; results unused."""
+        """Run a batch's path on 1 and ``batch`` copies of ``image`` (H, W, 3) uint8; results unused.
+
+        The detector and the pose maths (whose first calls load code and
+        allocate), not the change detector, whose state stays untouched.
+        """
         x = torch.from_numpy(image).permute(2, 0, 1)[None].to(self.device)
         with torch.inference_mode():
             for n in sorted({1, self.batch}):
-                self.detector(x.expand(n, -1, -1, -1).contiguous())
+                res = self.detector(x.expand(n, -1, -1, -1).contiguous())
+                red, blue = res.red.detach().to("cpu", torch.float64), res.blue.detach().to("cpu", torch.float64)
+                cam, _ = rigid_from_pairs(red, blue, red, blue, self.center, mask=res.found.cpu().all(1))
+                correct_points(red, blue, cam, self.center)
 
     # ------------------------------------------------------------------ reference
     def _load_reference(self, path: Path) -> Track:
