@@ -213,10 +213,12 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--window", type=int, default=None, help="detector window (default: the detector's)")
     p.add_argument("--n-sigma", type=float, default=None, help="detector threshold (default: the detector's)")
+    p.add_argument("--extend", type=int, default=None,
+                   help="longer right parts tested besides the window (default: the detector's)")
     p.add_argument("--no-bumps", action="store_true", help="only the false-alarm day")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     a = p.parse_args(argv)
-    kw = {k: v for k, v in (("window", a.window), ("n_sigma", a.n_sigma)) if v is not None}
+    kw = {k: v for k, v in (("window", a.window), ("n_sigma", a.n_sigma), ("extend", a.extend)) if v is not None}
     report: Dict[str, object] = {"hours": a.hours, "fps": a.fps, "settings": kw or "defaults"}
     t0 = time.perf_counter()
     sim = simulate(a.hours, a.fps, a.seed, bumps=False)
@@ -225,7 +227,8 @@ def main(argv=None) -> int:
     changes, _, tdet = run_detector(sim, det)
     n = int(round(a.hours * 3600 * a.fps))
     per_day = len(changes) * 24.0 / a.hours
-    print(f"no bumps: {n} frames ({len(sim['frame'])} delivered), window {det.window}, n_sigma {det.n_sigma:g}: "
+    print(f"no bumps: {n} frames ({len(sim['frame'])} delivered), seed {a.seed}, window {det.window}, "
+          f"n_sigma {det.n_sigma:g}, extend {det.extend}: "
           f"{len(changes)} false alarm(s) = {per_day:.2f} per 24 h; simulated in {tsim:.1f} s, "
           f"detector {tdet:.1f} s ({len(sim['frame']) / tdet / 1e3:.0f} k frames/s)")
     for c in changes[:10]:
@@ -249,7 +252,12 @@ def main(argv=None) -> int:
             print(f"| {r['size']:g} {r['unit']} | {r['found']}/{r['bumps']} = {100 * r['rate']:.1f} % | "
                   f"{r['latency_median']:.0f} | {r['latency_max']:.0f} | {r['location_error_median']:.0f} | "
                   f"{r['location_error_max']:.0f} |")
-        report.update(bumps=rows, unmatched_changes_with_bumps=len(extra))
+        big = [r for r in rows if r["size"] >= det.min_step[0 if r["unit"] == "deg" else 1] - 1e-9]
+        lat_max = max((r["latency_max"] for r in big if r["found"]), default=math.nan)
+        bound = det.window + 0.1 * a.fps
+        print(f"bumps >= min_step: {sum(r['found'] for r in big)} of {sum(r['bumps'] for r in big)} detected, "
+              f"latency at most {lat_max:.0f} frames (bound {bound:.0f})")
+        report.update(bumps=rows, unmatched_changes_with_bumps=len(extra), latency_max_min_step=lat_max)
     print(f"total {time.perf_counter() - t0:.1f} s")
     if a.json:
         Path(a.json).write_text(json.dumps(report, indent=1))
