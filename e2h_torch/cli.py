@@ -151,7 +151,8 @@ def cmd_watch(args: argparse.Namespace) -> int:
     det = {k: v for k, v in (("window", args.window), ("n_sigma", args.n_sigma)) if v is not None}
     mon = Monitor(args.source, args.reference, args.out, offset=args.offset, config=load_config(args.config),
                   device=check_device(args.device, "--device"), realtime=args.realtime,
-                  drop_frames=False if args.no_drop else None, batch=args.batch, self_frames=args.self_frames,
+                  drop_frames=False if args.no_drop else None, batch=args.batch, queue_size=args.queue,
+                  self_frames=args.self_frames,
                   target_timeout_s=args.target_timeout, max_frames=args.max_frames, duration_s=args.duration,
                   webhook=args.webhook, status=None if args.quiet else sys.stderr, echo=sys.stdout, detector=det)
     previous = {sig: signal.signal(sig, lambda *_: mon.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -214,6 +215,8 @@ def add_watch_parser(sub) -> None:
     w.add_argument("--window", type=int, default=None, help="change detector window, frames (default 10)")
     w.add_argument("--n-sigma", type=float, default=None, help="change detector threshold (default 6)")
     w.add_argument("--batch", type=int, default=8, help="most frames per detector batch")
+    w.add_argument("--queue", type=int, default=None,
+                   help="frames held between decoding and processing (default 2 x --batch)")
     w.add_argument("--self-frames", type=int, default=30, help="frames of the 'self' reference pose")
     w.add_argument("--target-timeout", type=float, default=10.0, help="error if the target is not seen within S s")
     w.add_argument("--quiet", action="store_true", help="no live status line")

@@ -310,3 +310,14 @@ def test_monitor_warms_up_before_decoding_starts(tmp_path, bumped):
     mon = Monitor(src, "self", None, config=CFG, warm_up=False, max_frames=40)
     assert mon.source is src and src.queue_size == 5
     assert mon.run()["frames"] == 40
+
+
+def test_watch_queue_option(tmp_path, cfg_file, capsys):
+    video = tmp_path / "run.mp4"
+    write_video(video, render(12), fps=10.0)
+    code, err = watch_here(capsys, video, "--reference", "self", "--out", tmp_path / "o", "--config", cfg_file,
+                           "--queue", 0)
+    assert code != 0 and "queue_size must be >= 1" in err and len(err.strip().splitlines()) == 1
+    mon = Monitor(video, "self", None, config=CFG, queue_size=7, warm_up=False)
+    assert mon.source.queue_size == 7
+    mon.close()
