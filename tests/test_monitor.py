@@ -114,7 +114,7 @@ def test_interrupted_stream_reconnects(tmp_path, cfg_file, bumped):
     ev = events(tmp_path / "events.jsonl")
     gaps = [e for e in ev if e["event"] == "stream_gap"]
     assert len(gaps) == 1 and gaps[0]["after_frame"] == 29
-    assert gaps[0]["attempts"] >= 2 and gaps[0]["gap_s"] >= 1.0
+    assert gaps[0]["attempts"] >= 2 and gaps[0]["gap_s"] >= 0.5  # a refused try, then 0.5 s of backoff at least
     stop = ev[-1]
     assert stop["event"] == "stopped" and stop["frames"] == 50 and stop["reason"] == "limit reached"
     assert stop["gaps"] == 1 and stop["dropped"] == 0
