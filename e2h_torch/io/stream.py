@@ -22,8 +22,8 @@ and decodes its first frame (:attr:`LiveSource.info`, :attr:`LiveSource.first_im
 :meth:`LiveSource.start` starts the decoding thread (opening first if needed),
 so a consumer can get ready (e.g. warm a detector up on the first frame)
 before frames start to arrive. Decoding uses one FFmpeg thread by default
-(``decode_threads``): it then takes a few ms of one core per 720p frame and
-leaves the other cores to the consumer's own threads.
+(``decode_threads``), which leaves the other cores to the consumer's own
+threads.
 
 A live stream that breaks or ends is reopened with exponential backoff
 (0.5 s doubling up to ``max_backoff``); the consumer receives a
@@ -153,9 +153,10 @@ class LiveSource:
             consumer's threads).
 
     Raises:
-        StreamError: on :meth:`open` / :meth:`start` (or ``with``): the source cannot be
-            opened, it has no video stream, or gives no frame within
-            ``open_timeout``; TypeError for a source of the wrong type.
+        StreamError: on :meth:`open` or :meth:`start` (or ``with``): the
+            source cannot be opened, it has no video stream, or gives no
+            frame within ``open_timeout``; TypeError for a source of the
+            wrong type.
 
     Example:
         >>> with LiveSource("rtsp://127.0.0.1:8554/cam") as src:   # doctest: +SKIP
