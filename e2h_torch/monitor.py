@@ -7,7 +7,9 @@ frame with the reference, and feeds the per-frame camera transforms to an
 :class:`~e2h_torch.changes.OnlineChangeDetector`. Iterating over a monitor
 yields a :class:`FrameResult` per processed frame and an :class:`Event` per
 camera change, stream gap, reference choice or stop; :meth:`Monitor.run`
-consumes it all (what ``e2h-torch watch`` does).
+consumes it all (what ``e2h-torch watch`` does). Constructing a monitor
+opens the source and warms the detector up on its first frame; decoding
+starts with the iteration, so frames do not pile up before the loop runs.
 
 References:
 
