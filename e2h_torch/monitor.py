@@ -383,8 +383,9 @@ class Monitor:
     def _warm_up(self, image: np.ndarray) -> None:
         """Run a batch's path on 1 and ``batch`` copies of ``image`` (H, W, 3) uint8; results unused.
 
-        The detector and the pose maths (whose first calls load code and
-        allocate), not the change detector, whose state stays untouched.
+        The detector, the pose maths and the stretch median (whose first
+        calls load code and allocate), not the change detector, whose state
+        stays untouched.
         """
         x = torch.from_numpy(image).permute(2, 0, 1)[None].to(self.device)
         with torch.inference_mode():
@@ -392,7 +393,7 @@ class Monitor:
                 res = self.detector(x.expand(n, -1, -1, -1).contiguous())
                 red, blue = res.red.detach().to("cpu", torch.float64), res.blue.detach().to("cpu", torch.float64)
                 cam, _ = rigid_from_pairs(red, blue, red, blue, self.center, mask=res.found.cpu().all(1))
-                correct_points(red, blue, cam, self.center)
+                correct_points(red, blue, torch.from_numpy(np.median(cam.numpy(), axis=0)), self.center)
 
     # ------------------------------------------------------------------ reference
     def _load_reference(self, path: Path) -> Track:
