@@ -125,8 +125,10 @@ def rigid_from_pairs(
         check_tensor(t, name)
         if t.shape[-1:] != (2,):
             raise ValueError(f"{name} must have shape (..., 2), got {tuple(t.shape)}")
-    shape = torch.broadcast_shapes(ref_red.shape, ref_blue.shape, cur_red.shape, cur_blue.shape)
-    pts = torch.stack([p.expand(shape) for p in (ref_red, ref_blue, cur_red, cur_blue)], dim=-2)  # (..., 4, 2)
+    # (torch.broadcast_shapes imports sympy on its first call: most of a second of start-up)
+    parts = torch.broadcast_tensors(ref_red, ref_blue, cur_red, cur_blue)
+    shape = parts[0].shape
+    pts = torch.stack(parts, dim=-2)  # (..., 4, 2)
     valid = torch.isfinite(pts).all(dim=-1).all(dim=-1)
     if mask is not None:
         valid = valid & mask.to(torch.bool)
