@@ -40,6 +40,7 @@ import math
 from typing import Callable, NamedTuple, Optional, Tuple
 
 import torch
+from torch.profiler import record_function
 
 from ._hough_refine import crop_edge_points, crops, fit_in_crops, to_full_resolution
 from ._hough_search import SIGNS
@@ -314,11 +315,16 @@ def locate_ellipses_in_crops(images: torch.Tensor, owner: torch.Tensor, coarse: 
     r_hi = float(coarse[:, 2].detach().max())
     reach = r_hi * 2.0 / (1.0 + min_axis_ratio) + margin  # the largest major axis the fit may end in
     size = 2 * int(math.ceil(reach + 3 * sigma + 4)) + 1
-    crop, origin = crops(images, owner, coarse[:, :2], size, pad)
-    pts = crop_edge_points(prepare(crop), low, high, sigma, backend)
+    with record_function("e2h.fine.crops"):
+        crop, origin = crops(images, owner, coarse[:, :2], size, pad)
+        image = prepare(crop)
+    with record_function("e2h.fine.edge_points"):
+        pts = crop_edge_points(image, low, high, sigma, backend)
     window = (max(0.5, float(coarse[:, 2].detach().min()) - margin), r_hi + margin)
-    circ, _, circ_ok = fit_in_crops(pts, size, origin, coarse, window, margin, sigma, polarity)
+    with record_function("e2h.fine.circle_fit"):
+        circ, _, circ_ok = fit_in_crops(pts, size, origin, coarse, window, margin, sigma, polarity)
     start = coarse if start is None else start
-    return fit_ellipses(pts, origin, start, sign=SIGNS[polarity][1], margin=margin, sigma=sigma,
-                        min_axis_ratio=min_axis_ratio, max_rms_px=max_rms_px, max_centre_se_px=max_centre_se_px,
-                        min_arc=min_arc, circles=(circ, circ_ok))
+    with record_function("e2h.fine.ellipse_fit"):
+        return fit_ellipses(pts, origin, start, sign=SIGNS[polarity][1], margin=margin, sigma=sigma,
+                            min_axis_ratio=min_axis_ratio, max_rms_px=max_rms_px,
+                            max_centre_se_px=max_centre_se_px, min_arc=min_arc, circles=(circ, circ_ok))

@@ -41,6 +41,7 @@ from typing import Any, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 import torch
 from torch import nn
+from torch.profiler import record_function
 
 from ._checks import (IMAGE_DTYPES, check_bool, check_choice, check_image, check_not_meta, check_number,
                       check_odd_kernel_size, check_radius_range, check_thresholds)
@@ -314,26 +315,32 @@ class FiducialDetector(nn.Module):
         # The filter on the area-downsampled frames (a quarter of the work at downsample 2), then both
         # colours of all frames in one batch (2T, 1, h, w).
         f = self.downsample
-        small = area_downsample(frames, f)
-        small = hybrid_median_blur(small, k) if k else small
-        evidence = self.segmenter(small if small.dtype == torch.uint8 else small.to(fdt))  # (T, 2, h, w)
+        with record_function("e2h.fiducial.downsample"):
+            small = area_downsample(frames, f)
+        with record_function("e2h.fiducial.filter"):
+            small = hybrid_median_blur(small, k) if k else small
+        with record_function("e2h.fiducial.colour"):
+            evidence = self.segmenter(small if small.dtype == torch.uint8 else small.to(fdt))  # (T, 2, h, w)
         ev = evidence.reshape(2 * t, 1, *evidence.shape[-2:])
-        # evidence maps are flat away from the ink: edges only on the tiles that can hold one (same result)
         threshold = self.min_score * (ELLIPSE_PROPOSAL if self.shape == "ellipse" else 1.0)
-        res = hough_circles(ev, (r_min / f, r_max / f), max_circles=2, threshold=threshold, polarity="bright",
-                            low_threshold=self.low_threshold, high_threshold=self.high_threshold, sigma=self.sigma,
-                            skip_flat=True)
+        with record_function("e2h.fiducial.coarse_hough"):
+            # evidence maps are flat away from the ink: edges only where they can be (same result)
+            res = hough_circles(ev, (r_min / f, r_max / f), max_circles=2, threshold=threshold, polarity="bright",
+                                low_threshold=self.low_threshold, high_threshold=self.high_threshold,
+                                sigma=self.sigma, skip_flat=True)
         circles, score, valid = res
         best = to_full_resolution(circles[:, 0], f)  # (2T, 3)
         found = valid[:, 0] & (score[:, 0] >= threshold)
         start = best
         if self.shape == "ellipse":
-            idx = found.nonzero().squeeze(1)
-            if idx.numel() > 0:
-                start = best.clone()
-                start[idx] = blob_circles(ev, idx, circles[idx, 0], f, self.min_axis_ratio).to(best.dtype)
+            with record_function("e2h.fiducial.ellipse_start"):
+                idx = found.nonzero().squeeze(1)
+                if idx.numel() > 0:
+                    start = best.clone()
+                    start[idx] = blob_circles(ev, idx, circles[idx, 0], f, self.min_axis_ratio).to(best.dtype)
         return _Coarse(best, found, score[:, 0], start, small if f == 1 else None)
 
+    @record_function("e2h.fiducial.fine")
     def _fine(self, frames: torch.Tensor, coarse: _Coarse, fdt: torch.dtype) -> FiducialResult:
         """Steps 4-5: the coarse proposals located in full-resolution crops of (T, 3, H, W) ``frames``."""
         t = frames.shape[0]
