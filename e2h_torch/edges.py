@@ -194,8 +194,10 @@ def edge_features(
     other devices); both are exact.
 
     The OpenCV kernel (``backend="opencv"``, and ``"auto"`` for CPU
-    inference; the default is ``"torch"``, whose outputs mean the same on
-    every device and with or without autograd) runs ``cv2.Sobel`` and ``cv2.Canny`` on int16 Sobel sums
+    inference; the default here is ``"torch"``, whose ``magnitude`` is the
+    whole NMS ridge on every device and with or without autograd) runs
+    ``cv2.Sobel`` and ``cv2.Canny`` on int16 Sobel sums, the images of a batch
+    in parallel
     (exact for uint8 grey without smoothing, else rounded to 1/8000 of a
     Sobel sum on a [0, 1] image). Its outputs against the torch kernel's:
     ``edges`` differ only where a comparison ties (diagonal NMS ties, where
