@@ -39,9 +39,10 @@ def turn_matrix(params: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
     """
     tx, ty, th, qq = params[0], params[1], params[2], params[3]
     q = qq / (L_PX * L_PX)
-    cs, sn = torch.cos(th), torch.sin(th)
     one, zero = torch.ones((), dtype=params.dtype), torch.zeros((), dtype=params.dtype)
-    s = torch.stack([torch.stack([cs, -sn, tx]), torch.stack([sn, cs, ty]), torch.stack([-q * tx, -q * ty, one])])
+    gen = torch.stack([torch.stack([zero, -th, tx]), torch.stack([th, zero, ty]),
+                       torch.stack([-q * tx, -q * ty, zero])])
+    s = torch.linalg.matrix_exp(gen)
     cm = torch.stack([torch.stack([one, zero, c[0]]), torch.stack([zero, one, c[1]]),
                       torch.stack([zero, zero, one])])
     cinv = torch.stack([torch.stack([one, zero, -c[0]]), torch.stack([zero, one, -c[1]]),
@@ -56,29 +57,40 @@ def robust_var(res: torch.Tensor) -> torch.Tensor:
 
 
 def fit_turn(src: torch.Tensor, dst: torch.Tensor, c: torch.Tensor, *, q: Optional[float] = None,
-              theta: Optional[float] = None, shift: Optional[torch.Tensor] = None,
+              theta: Optional[float] = None, shift: Optional[torch.Tensor] = None, differences: bool = False,
               iterations: int = 8) -> Tuple[torch.Tensor, torch.Tensor, float]:
     """Fit a camera-turn step (:func:`turn_matrix`) mapping src (M, 2) to dst (M, 2), Huber IRLS.
 
     ``q`` (as ``Q``), ``theta`` and ``shift`` (tx, ty) are held fixed where
-    given. Returns ``(params (4,), covariance of the free ones padded to
-    (4, 4), sigma px)``.
+    given. With ``differences``, src and dst are (M, 2, 2) [frame, disk, xy]
+    and the residual is that of each frame's red - blue vector: a machine
+    error (both disks moved alike) cancels in it, so the turn and the focal
+    term fitted this way do not absorb one (the shift is then barely
+    measurable: hold it). Returns ``(params (4,), covariance of the free ones
+    padded to (4, 4), sigma px)``.
     """
     free = ([0, 1] if shift is None else []) + ([2] if theta is None else []) + ([3] if q is None else [])
     t0 = (0.0, 0.0) if shift is None else (float(shift[0]), float(shift[1]))
     p = torch.tensor([t0[0], t0[1], 0.0 if theta is None else theta, 0.0 if q is None else q], dtype=torch.float64)
-    ok = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1)
+    if differences:
+        ok = torch.isfinite(src).all(-1).all(-1) & torch.isfinite(dst).all(-1).all(-1)
+    else:
+        ok = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1)
     src, dst = src[ok], dst[ok]
     cov = torch.zeros(4, 4, dtype=torch.float64)
     if src.shape[0] < 2:
         return p, cov + 1.0, math.nan
+    target = dst[:, 0] - dst[:, 1] if differences else dst
 
     def resid(v: torch.Tensor) -> torch.Tensor:
         full = p.clone()
         full[free] = v
-        return (apply_model(turn_matrix(full, c)[None], src[None])[0] - dst).reshape(-1)
+        moved = apply_model(turn_matrix(full, c)[None], src.reshape(1, -1, 2))[0].reshape(src.shape)
+        if differences:
+            moved = moved[:, 0] - moved[:, 1]
+        return (moved - target).reshape(-1)
 
-    w = torch.ones(src.shape[0] * 2, dtype=torch.float64)
+    w = torch.ones(target.numel(), dtype=torch.float64)
     v = p[free].clone()
     sigma = 1.0
     for _ in range(iterations):
@@ -102,16 +114,37 @@ def fit_turn(src: torch.Tensor, dst: torch.Tensor, c: torch.Tensor, *, q: Option
     return p, cov, math.sqrt(s2)
 
 
+def _pair_residual(h: torch.Tensor, ref: torch.Tensor, cur: torch.Tensor) -> float:
+    """Median norm of the red - blue residual of (M, 2, 2) pairs mapped by h (3, 3), px."""
+    moved = apply_model(h[None], ref.reshape(1, -1, 2))[0].reshape(ref.shape)
+    return float(((moved[:, 0] - moved[:, 1]) - (cur[:, 0] - cur[:, 1])).norm(dim=-1).median())
+
+
 def first_as_turn(h_own: torch.Tensor, ref: torch.Tensor, cur: torch.Tensor, c: torch.Tensor, q: Optional[float],
                    ratio: float) -> Tuple[torch.Tensor, torch.Tensor, bool, str]:
-    """The first segment as a camera turn: (h, cov (9, 9), accepted, sentence)."""
+    """The first segment as a camera turn: (h, cov (9, 9), accepted, sentence).
+
+    ``ref``, ``cur``: (M, 2, 2) [frame, disk, xy]. The turn and the focal term
+    (where ``q`` is None) come from the red - blue vectors, the shift from the
+    positions with them held, so a machine error inside the segment only moves
+    the shift (the segment's level). The turn is accepted where its median
+    red - blue residual is at most ``ratio`` times that of the segment's own
+    model ``h_own`` (+ 0.005 px); both are immune to machine errors.
+    """
     src, dst = ref.reshape(-1, 2), cur.reshape(-1, 2)
-    par, cov_p, _ = fit_turn(src, dst, c, q=q)
+    par, cov_pos, _ = fit_turn(src, dst, c, q=q)
+    shape, cov_shape = par, cov_pos
+    for _ in range(2):
+        shape, cov_shape, _ = fit_turn(ref, cur, c, q=q, shift=par[:2], differences=True)
+        par, cov_pos, _ = fit_turn(src, dst, c, q=float(shape[3]), theta=float(shape[2]))
+    par = torch.cat([par[:2], shape[2:]])
+    cov_p = torch.zeros(4, 4, dtype=torch.float64)
+    cov_p[:2, :2], cov_p[2:, 2:] = cov_pos[:2, :2], cov_shape[2:, 2:]
     h = turn_matrix(par, c)
-    med_t = float((apply_model(h[None], src[None])[0] - dst).norm(dim=-1).median())
-    med_h = float((apply_model(h_own[None], src[None])[0] - dst).norm(dim=-1).median())
+    med_t = _pair_residual(h, ref, cur)
+    med_h = _pair_residual(h_own, ref, cur)
     ok = med_t <= ratio * med_h + 0.005
-    why = (f"median residual {med_t:.4f} px against {med_h:.4f} px for its own model"
+    why = (f"median red - blue residual {med_t:.4f} px against {med_h:.4f} px for its own model"
            + (f", focal term Q = {float(par[3]):.3f}" if q is None else ""))
     # Covariance of h's entries from the turn's parameters.
     jac = torch.func.jacrev(lambda v: turn_matrix(v, c).reshape(-1))(par)  # (9, 4)

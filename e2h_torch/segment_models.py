@@ -120,6 +120,116 @@ def _fit_groups(ref: torch.Tensor, cur: torch.Tensor, groups: Sequence[torch.Ten
     return fit_camera_model(r, c, mask=m, model=model, segments=list(labels), **fit_options)
 
 
+def _tukey(e: torch.Tensor) -> torch.Tensor:
+    """Tukey biweights (N,) of (N, 2) residuals (the part both disks share, as a machine error moves them)."""
+    sig = (1.4826 * (e - e.median(0).values).abs().median(0).values).clamp_min(1e-4)
+    u = (e / (4.685 * sig)).square().sum(-1).clamp(max=1.0)
+    return ((1.0 - u).square()).clamp_min(1e-6)
+
+
+def _jump(r_b: torch.Tensor, r_a: torch.Tensor, t_b: torch.Tensor, t_a: torch.Tensor, iterations: int = 5
+          ) -> Tuple[torch.Tensor, ...]:
+    """The jump (2,) at a change of residuals that go on along a line, and its variance (2,).
+
+    ``r_b``, ``r_a``: (N, 2, 2) residuals [frame, disk, xy] before and after
+    the change at times ``t_b``, ``t_a`` (N,). A level per side and disk, one
+    slope per coordinate shared by both sides, fitted with Tukey weights per
+    frame on the part both disks share (a machine error moves them alike; a
+    short one inside a side is an outlier there). The jump is the difference
+    of the two sides' lines at one time.
+    """
+    r = torch.cat([r_b, r_a])
+    t = torch.cat([t_b, t_a]).to(torch.float64)
+    side = torch.cat([torch.zeros(len(t_b), dtype=torch.bool), torch.ones(len(t_a), dtype=torch.bool)])
+    # Start from the sides' medians (no slope), so that the first weights already drop a machine error that
+    # covers a minority of a side.
+    med = torch.where(side[:, None, None], r_a.median(0).values, r_b.median(0).values)
+    w = _tukey((r - med).mean(1))
+    for it in range(iterations + 1):
+        stats = []
+        for m in (~side, side):
+            ws = w[m] / w[m].sum()
+            tm = (ws * t[m]).sum()
+            rm = (ws[:, None, None] * r[m]).sum(0)
+            stats.append((tm, rm))
+        d = torch.where(side, t - stats[1][0], t - stats[0][0])
+        centred = r - torch.where(side[:, None, None], stats[1][1], stats[0][1])
+        sxx = 2.0 * float((w * d * d).sum())
+        slope = ((w * d)[:, None, None] * centred).sum((0, 1)) / sxx if sxx > 0 else torch.zeros(2, dtype=torch.float64)
+        fitted = centred - slope * d[:, None, None]
+        if it == iterations:
+            break
+        w = _tukey(fitted.mean(1))
+    v = robust_var(fitted.reshape(-1, 2))
+    (tb, lb), (ta, la) = stats
+    gap = float(ta - tb)
+    n_b, n_a = float(w[~side].sum()), float(w[side].sum())
+    var_b = v / sxx * gap * gap if sxx > 0 else torch.zeros(2, dtype=torch.float64)
+    jump = (la - lb).mean(0) - slope * gap
+    var_jump = v * (0.5 / n_b + 0.5 / n_a) + var_b
+    return jump, var_jump
+
+
+def _clean_length(e: torch.Tensor, min_rows: int = 3, z_max: float = 5.0) -> int:
+    """Rows from the start of (N, 2) residuals before the first step in them.
+
+    ``e`` runs from a change outwards (one row per frame: the residual both
+    disks share). Each split is tested by a line + step fit (the step's
+    ``|z| > z_max`` against the noise of the first differences); the series
+    is cut at the most significant step and tested again, so a drift (a line)
+    is no step, and a machine error that starts or ends inside the stretch
+    ends it.
+    """
+    n = int(e.shape[0])
+    while n >= 2 * min_rows:
+        x = e[:n]
+        d = x[1:] - x[:-1]
+        sig = (1.4826 * (d - d.median(0).values).abs().median(0).values / math.sqrt(2.0)).clamp_min(1e-4)
+        t = torch.arange(n, dtype=torch.float64)
+        ks = torch.arange(min_rows, n - min_rows + 1)
+        step = (t[None, :] >= ks[:, None]).to(torch.float64)  # (K, n)
+        design = torch.stack([torch.ones_like(step), t.expand_as(step), step], -1)  # (K, n, 3)
+        gram_inv = torch.linalg.inv(design.transpose(1, 2) @ design)
+        coef = gram_inv @ design.transpose(1, 2) @ x  # (K, 3, 2)
+        z = (coef[:, 2].abs() / (sig * gram_inv[:, 2, 2, None].sqrt())).amax(-1)
+        k = int(torch.argmax(z))
+        if float(z[k]) <= z_max:
+            break
+        n = int(ks[k])
+    return n
+
+
+def _step_jump(h_prev: torch.Tensor, h_next: torch.Tensor, ref: torch.Tensor, cur: torch.Tensor,
+               before: torch.Tensor, after: torch.Tensor, min_rows: int = 3
+               ) -> Tuple[int, int, torch.Tensor, torch.Tensor]:
+    """How far the estimate of a camera step is off, the machine error carried across the change.
+
+    ``before`` and ``after`` are the rows (index tensors, in order; the row
+    number stands for time) of the segments before and after the change. The
+    residuals of the previous map ``h_prev`` (3 x 3) before the change and of
+    the estimate ``h_next`` of the map after it are taken for a machine error
+    that goes on smoothly across the change (:func:`_jump`: a line on each
+    side with one shared slope, so a slow drift is carried on instead of being
+    taken for the camera step); what jumps at the change is the estimate's
+    error. Each side's line runs from the change to the first step in its
+    residuals (:func:`_clean_length`): a machine error that starts or ends
+    there is not carried across.
+
+    Returns:
+        ``(rows used before, rows used after, jump (2,) px, its variance (2,))``:
+        ``h_next``'s shift must grow by ``jump``.
+    """
+    def resid(m: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        return cur[r] - apply_model(m[None], ref[r].reshape(1, -1, 2))[0].reshape(-1, 2, 2)
+
+    r_b, r_a = resid(h_prev, before), resid(h_next, after)
+    n_b = max(_clean_length(r_b.mean(1).flip(0), min_rows), min(min_rows, len(before)))
+    n_a = max(_clean_length(r_a.mean(1), min_rows), min(min_rows, len(after)))
+    t_b, t_a = before.to(torch.float64), after.to(torch.float64)
+    jump, var = _jump(r_b[-n_b:], r_a[:n_a], t_b[-n_b:], t_a[:n_a])
+    return n_b, n_a, jump, var
+
+
 def _focal_term(h: torch.Tensor, ref: torch.Tensor, cur: torch.Tensor, rows: Sequence[torch.Tensor],
                 have: Sequence[int], c: torch.Tensor, window: int, proj: Sequence[bool]) -> Tuple[float, str]:
     """The camera's ``Q = L^2 / f^2`` from the steps between the segments' own fits (weighted mean, >= 0)."""
@@ -131,14 +241,12 @@ def _focal_term(h: torch.Tensor, ref: torch.Tensor, cur: torch.Tensor, rows: Seq
         src = apply_model(h[p][None], ref[rows[s]].reshape(1, -1, 2))[0]
         dst = cur[rows[s]].reshape(-1, 2)
         par, cov, _ = fit_turn(src, dst, c)
-        # Hold the shift at the change's (continuity of the machine error) so a long machine error inside the
-        # segment cannot pass for the focal term.
-        before, after = rows[p][-window:], rows[s][:window]
-        m_before = (cur[before] - apply_model(h[p][None], ref[before].reshape(1, -1, 2))[0].reshape(-1, 2, 2)).mean(0)
-        w_src = (apply_model(h[p][None], ref[after].reshape(1, -1, 2))[0].reshape(-1, 2, 2) + m_before).reshape(-1, 2)
-        for _ in range(2):
-            win, _, _ = fit_turn(w_src, cur[after].reshape(-1, 2), c, q=float(par[3]), theta=float(par[2]))
-            par, cov, _ = fit_turn(src, dst, c, shift=win[:2])
+        # Hold the shift at the change's (continuity of the machine error) and take the turn and the focal term
+        # from the red - blue vectors, so a long machine error inside the segment cannot pass for the focal term.
+        pairs = src.reshape(-1, 2, 2)
+        for _ in range(3):
+            jump = _step_jump(h[p], turn_matrix(par, c) @ h[p], ref, cur, rows[p], rows[s])[2]
+            par, cov, _ = fit_turn(pairs, cur[rows[s]], c, shift=par[:2] + jump, differences=True)
         var = float(cov[3, 3])
         if math.isfinite(float(par[3])) and var > 0:
             vals.append(float(par[3]))
@@ -199,14 +307,38 @@ def select_models(ref: torch.Tensor, cur: torch.Tensor, groups: Sequence[torch.T
     return out
 
 
+def _step_turn(seg_src: torch.Tensor, seg_cur: torch.Tensor, c: torch.Tensor, q: float, shift: torch.Tensor,
+               agree: float = 2.0) -> Tuple[torch.Tensor, str]:
+    """The turn of a camera step over a whole segment, with its shift held: (params (4,), how it was set).
+
+    ``seg_src`` (2M, 2): the previous map of the segment's reference points;
+    ``seg_cur`` (M, 2, 2) the current ones. The turn from the red - blue
+    vectors is immune to machine errors (both disks moved alike); the one
+    from the positions has the field as its lever and is several times less
+    noisy, but a machine error inside the segment pulls it. Where the two
+    agree within ``agree`` standard errors of their difference, their
+    inverse-variance mean is taken, otherwise the red - blue one.
+    """
+    by_diff, cov_d, _ = fit_turn(seg_src.reshape(-1, 2, 2), seg_cur, c, q=q, shift=shift, differences=True)
+    by_pos, cov_p, _ = fit_turn(seg_src, seg_cur.reshape(-1, 2), c, q=q, shift=shift)
+    v_d, v_p = float(cov_d[2, 2]), float(cov_p[2, 2])
+    gap = float(by_pos[2] - by_diff[2])
+    if not (v_d > 0 and v_p > 0) or abs(gap) > agree * math.sqrt(v_d + v_p):
+        return by_diff, "from the red - blue vectors of the whole segment"
+    out = by_diff.clone()
+    out[2] = (by_diff[2] / v_d + by_pos[2] / v_p) / (1.0 / v_d + 1.0 / v_p)
+    return out, "from the whole segment (its red - blue vectors and positions agree)"
+
+
 def _chain(h: torch.Tensor, cov: torch.Tensor, ref: torch.Tensor, cur: torch.Tensor, rows: Sequence[torch.Tensor],
            have: Sequence[int], c: torch.Tensor, qs: Sequence[float], window: int, n_sigma: float
            ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, List[str]]:
     """Each later segment = the camera step at its change applied to the previous segment's model.
 
-    The step's turn comes from the whole segment, its shift from ``window``
-    frames on each side of the change, where the residual after the change
-    must equal the one before it (the machine error goes on across it).
+    The step's turn comes from the whole segment (:func:`_step_turn`), its
+    shift from the frames on each side of the change (:func:`_step_jump`),
+    where the residual after the change must go on from the one before it
+    (the machine error goes on across it, a slow drift included).
 
     Returns:
         ``(h, cov, step_se (S, 2), one note per later segment)``.
@@ -219,20 +351,16 @@ def _chain(h: torch.Tensor, cov: torch.Tensor, ref: torch.Tensor, cur: torch.Ten
         q = float(qs[j])
         seg_src = apply_model(h[p][None], ref[rows[s]].reshape(1, -1, 2))[0]
         full, _, _ = fit_turn(seg_src, cur[rows[s]].reshape(-1, 2), c, q=q)
-        before, after = rows[p][-window:], rows[s][:window]
-        r_before = cur[before] - apply_model(h[p][None], ref[before].reshape(1, -1, 2))[0].reshape(-1, 2, 2)
-        m_before = r_before.mean(0)  # (2 disks, 2): the machine error seen just before the change
-        v_before = robust_var(r_before.reshape(-1, 2)) / max(int(before.numel()), 1)
-        src = apply_model(h[p][None], ref[after].reshape(1, -1, 2))[0].reshape(-1, 2, 2) + m_before
-        win, cov_t, _ = fit_turn(src.reshape(-1, 2), cur[after].reshape(-1, 2), c, q=q, theta=float(full[2]))
-        # The turn again over the whole segment with the shift held at the change's, then the shift again:
-        # a long machine error inside the segment then cannot move the level.
-        turn, _, _ = fit_turn(seg_src, cur[rows[s]].reshape(-1, 2), c, q=q, shift=win[:2])
-        win, cov_t, _ = fit_turn(src.reshape(-1, 2), cur[after].reshape(-1, 2), c, q=q, theta=float(turn[2]))
+        # The shift from the frames at the change (the machine error carried across it), the turn from the
+        # red - blue vectors of the whole segment (a machine error moves both disks alike and cancels there).
+        turn, how = full, ""
+        for _ in range(4):
+            n_b, n_a, jump, var = _step_jump(h[p], turn_matrix(turn, c) @ h[p], ref, cur, rows[p], rows[s])
+            turn, how = _step_turn(seg_src, cur[rows[s]], c, q, turn[:2] + jump)
+        win = turn
         h[s] = turn_matrix(win, c) @ h[p]
         h[s] = h[s] / h[s][2, 2]
-        var = cov_t.diagonal()[:2] + v_before
-        at = ref[before].reshape(1, -1, 2).mean(1, keepdim=True)
+        at = ref[rows[p][-n_b:]].reshape(1, -1, 2).mean(1, keepdim=True)
         prev_var = transfer_se(h[p][None], cov[p][None], at)[0, 0].square()
         cov[s] = cov[p].clone()
         cov[s][2, 2] += float(var[0] + prev_var[0])
@@ -240,9 +368,9 @@ def _chain(h: torch.Tensor, cov: torch.Tensor, ref: torch.Tensor, cur: torch.Ten
         step_se[s] = var.sqrt()
         shift = win[:2] - full[:2]
         z = float((shift.abs() / var.sqrt()).max())
-        note = (f"chained: camera step at the change (turn {math.degrees(float(full[2])):+.4f} deg from the whole "
-                f"segment, shift ({float(win[0]):+.3f}, {float(win[1]):+.3f}) px from {before.numel()} + "
-                f"{after.numel()} frames at the change, {{q}}); the segment's own frames would put the shift "
+        note = (f"chained: camera step at the change (turn {math.degrees(float(turn[2])):+.4f} deg {how}, shift "
+                f"({float(win[0]):+.3f}, {float(win[1]):+.3f}) px from {n_b} + {n_a} frames at the change, {{q}}); "
+                "the segment's own frames would put the shift "
                 f"({float(shift[0]):+.3f}, {float(shift[1]):+.3f}) px away")
         if z > n_sigma:
             note += (f" ({z:.1f} standard errors): a machine error that goes on across the change is kept; one "
@@ -335,25 +463,32 @@ def fit_segment_cameras(
     # Steps into a segment whose own model is a homography are camera turns with the camera's focal term.
     proj = [model in ("auto", "homography") and models[k] == "homography" for k in have]
     q, q_note = 0.0, "rigid steps"
-    if chain and any(proj[1:] + [proj[0] and focal_px is not None]):
-        if focal_px is not None:
-            q, q_note = (L_PX / float(focal_px)) ** 2, f"steps as camera turns with the given focal length {focal_px:g} px"
-        else:
-            q, q_note = _focal_term(h, ref, cur, rows, have, c, window, proj)
-    if chain and model in ("auto", "homography") and (proj[0] or any(proj[1:])):
-        # Whatever its own fit chose (a long machine error can make a larger model fit better), the first
-        # segment is taken for the reference camera turned where that fits about as well.
-        first = have[0]
-        turn, turn_cov, ok, why = first_as_turn(h[first], ref[rows[first]], cur[rows[first]], c,
-                                                 q if (any(proj[1:]) or focal_px is not None) else None,
-                                                 turn_ratio)
-        if ok:
-            h[first] = turn
-            cov[first] = turn_cov
-            models[first] = "homography" if float(turn[2, 0].abs() + turn[2, 1].abs()) > 0 else "rigid"
-            notes[first] = f"the reference camera turned (3 parameters and the focal term): {why}"
-        else:
-            notes[first] += f" (not a camera turn: {why})"
+    steps_turn = chain and any(proj[1:] + [proj[0] and focal_px is not None])
+    first_turn = chain and model in ("auto", "homography") and (proj[0] or any(proj[1:]))
+    first = have[0]
+    h_own, cov_own, note_own = h[first].clone(), cov[first].clone(), notes[first]
+    # The focal term is measured through the first segment's map and the first segment is tried as a camera
+    # turn with that focal term: two rounds, so a machine error that its own fit absorbed does not bias it.
+    for _ in range(2 if (steps_turn and first_turn and focal_px is None) else 1):
+        if steps_turn:
+            if focal_px is not None:
+                q, q_note = (L_PX / float(focal_px)) ** 2, f"steps as camera turns with the given focal length {focal_px:g} px"
+            else:
+                q, q_note = _focal_term(h, ref, cur, rows, have, c, window, proj)
+        if first_turn:
+            # Whatever its own fit chose (a long machine error can make a larger model fit better), the first
+            # segment is taken for the reference camera turned where that fits about as well.
+            turn, turn_cov, ok, why = first_as_turn(h_own, ref[rows[first]], cur[rows[first]], c,
+                                                     q if (any(proj[1:]) or focal_px is not None) else None,
+                                                     turn_ratio)
+            if ok:
+                h[first] = turn
+                cov[first] = turn_cov
+                models[first] = "homography" if float(turn[2, 0].abs() + turn[2, 1].abs()) > 0 else "rigid"
+                notes[first] = f"the reference camera turned (3 parameters and the focal term): {why}"
+            else:
+                h[first], cov[first] = h_own, cov_own
+                notes[first] = note_own + f" (not a camera turn: {why})"
     if chain and len(have) > 1:
         qs = [q if proj[k] else 0.0 for k in range(len(have))]
         h, cov, step_se, lines = _chain(h, cov, ref, cur, rows, have, c, qs, window, n_sigma)

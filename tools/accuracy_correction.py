@@ -28,8 +28,8 @@ It also prints the ellipse-centre bias of the tracker against the truth
 (RMS of the smoothed reference tracking bias, mm). The ``in-plane`` case is
 an untilted camera with a rigid camera offset and bump (the 2-D scene).
 
-    python tools/accuracy_correction.py                 # 640x360, 100 frames per run, 5 cases
-    python tools/accuracy_correction.py --size 1280x720 --cases 18deg
+    python tools/accuracy_correction.py                 # 1280x720, 100 frames per run, 5 cases
+    python tools/accuracy_correction.py --size 640x360 --cases 18deg   # a quick run
 """
 from __future__ import annotations
 
@@ -44,6 +44,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 import torch
 
+from e2h_torch._cli_common import parse_size
 from e2h_torch.config import load_config
 from e2h_torch.fiducial import FiducialDetector
 from e2h_torch.pinhole import PinholeCamera
@@ -129,7 +130,7 @@ def _inject(track: Track, inj_px: np.ndarray) -> Track:
 
 def main(argv: Optional[List[str]] = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--size", default="640x360", help="WIDTHxHEIGHT (default 640x360)")
+    p.add_argument("--size", default="1280x720", help="WIDTHxHEIGHT (default 1280x720; 640x360 for quick runs)")
     p.add_argument("--frames", type=int, default=100, help="frames per run (25 fps)")
     p.add_argument("--bump-at", type=float, default=0.5, help="bump position as a fraction of the run")
     p.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES))
@@ -138,7 +139,10 @@ def main(argv: Optional[List[str]] = None) -> int:
                    help="camera models to run (auto+f: auto with the true focal length given)")
     p.add_argument("--cache", default=None, help="folder to keep tracked runs in (reruns skip rendering)")
     args = p.parse_args(argv)
-    w, h = (int(v) for v in args.size.lower().split("x"))
+    try:
+        h, w = parse_size(args.size, minimum=64)
+    except ValueError as exc:
+        p.error(str(exc))
     cfg = load_config()
     cfg["fiducial"]["radius_range"] = [15.0 * w / 1280, 35.0 * w / 1280]
     detector = FiducialDetector.from_config(cfg)
