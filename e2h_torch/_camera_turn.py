@@ -1,17 +1,20 @@
-"""A small turn of a pinhole camera about its centre, as a map between its images.
+"""A turn of a pinhole camera about its centre, as a map between its images.
 
-A camera that turns by a small angle about its own centre maps its image by
-``K R K^-1`` (``K``: the intrinsics, ``R``: the turn), whatever the scene. To
-first order in the turn, with ``u = p - c`` (``c`` the image centre, taken for
-the principal point), pan and tilt shift the image by ``t`` and roll turns it
-by ``theta``::
+A camera that turns about its own centre maps its image by ``K R K^-1``
+(``K``: the intrinsics, ``R``: the turn), whatever the scene. With the
+principal point at the image centre ``c``, square pixels and focal length
+``f``, and the turn's rotation vector ``w``, ``K R K^-1 = exp(K [w]x K^-1)``:
+in pixels about ``c`` its generator is::
 
-    u' = (R(theta) u + t) / (1 - q t.u),    q = 1 / f^2  (f: focal length, px)
+    [[0, -theta, tx], [theta, 0, ty], [-q tx, -q ty, 0]],    q = 1 / f^2
 
-``q = 0`` is the rigid change. :func:`turn_matrix` builds the 3 x 3 pixel
-map from ``(tx, ty, theta, Q)`` with ``Q = L^2 q`` (``L`` = 1000 px keeps the
-parameters of order 1); :func:`fit_turn` fits it (Huber IRLS, any of its
-parameters held); :func:`first_as_turn` tries it for a whole segment.
+with ``t = f (w_y, -w_x)`` (pan and tilt: to first order the image shift,
+px) and ``theta = w_z`` (roll). ``q = 0`` is a rigid change.
+:func:`turn_matrix` builds the 3 x 3 pixel map from ``(tx, ty, theta, Q)``
+with ``Q = L^2 q`` (``L`` = 1000 px keeps the parameters of order 1);
+:func:`fit_turn` fits it (Huber IRLS, any of its parameters held; on the
+red - blue vectors, which a machine error does not change, or on the
+positions); :func:`first_as_turn` tries it for a whole segment.
 """
 from __future__ import annotations
 
@@ -29,13 +32,14 @@ L_PX = 1000.0
 
 
 def turn_matrix(params: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """3 x 3 pixel map of a camera turn: ``u' = (R(theta) u + t) / (1 - q t.u)``, ``u = p - c``.
+    """3 x 3 pixel map of a camera turn about its centre: ``K R K^-1`` (see the module doc).
 
     ``params = (tx, ty, theta, Q)`` with ``t`` in px, ``theta`` in rad and
-    ``Q = L^2 / f^2`` (``f`` the focal length in px): a small turn of a
-    pinhole camera about its centre (pan, tilt: ``t``; roll: ``theta``) maps
-    the image by ``K R K^-1``, which is this map to first order in the turn;
-    ``Q = 0`` is the rigid change.
+    ``Q = L^2 / f^2`` (``f`` the focal length in px); ``c`` (2,) the
+    principal point, px. To first order in the turn ``u' = (R(theta) u + t) /
+    (1 - q t.u)``, ``u = p - c``; ``Q = 0`` is the rigid change. The map is
+    the matrix exponential of the generator, exact for any turn and smooth in
+    ``Q`` down to 0.
     """
     tx, ty, th, qq = params[0], params[1], params[2], params[3]
     q = qq / (L_PX * L_PX)

@@ -595,7 +595,7 @@ class ReferencePose(nn.Module):
         seg = segment_index(rr.shape[0], kept)
         cams = fit_segment_cameras(rr, rb, cr, cb, valid, seg, frames, self.image_size, model=self.camera_model,
                                    chain=self.chain, focal_px=self.focal_px,
-                                   window=int(self.detector["window"]))
+                                   min_rows=int(self.detector["min_segment"]))
         ok_ref = torch.isfinite(rr).all(-1).cpu() & torch.isfinite(rb).all(-1).cpu()
         cam, cam_se = frame_rigid(cams, seg, rr, rb, ok_ref, self.image_size)
         dev = rr.device

@@ -16,16 +16,21 @@ change to a single segment's fit when it lasts for most of the segment. The
 camera only changes at the detected changes, so each later segment is
 *chained* to the one before (:func:`fit_segment_cameras`): the previous
 segment's map followed by a camera step measured at the change. The step of
-a homography segment is a small turn of a pinhole camera about its centre
-(:func:`~e2h_torch._camera_turn.turn_matrix`: shift, roll and the focal term), other models take a
-rigid step. Its shift comes from ``window`` frames on each side of the change,
-where the residual after the change must equal the one before it; its turn
-from the whole segment. A machine error that goes on across the change is
-then kept, however long it is. One that starts or ends exactly at the change
-is indistinguishable from a camera change; where the chained shift and the
-segment's own frames disagree the segment's note says so. The first segment
-is taken for the reference camera turned where that fits about as well as
-its own model (fewer parameters absorb less of a machine error); a machine
+a homography segment is a turn of a pinhole camera about its centre
+(:func:`~e2h_torch._camera_turn.turn_matrix`: shift, roll and the focal
+term), other models take a rigid step. A machine error moves both disks
+alike, so it leaves each frame's red - blue vector as it is: the step's
+turn and the focal term come from the red - blue vectors of the whole
+segment (with the positions where both agree). The step's shift comes from
+the frames on each side of the change, where the residual after the change
+must go on from the one before it along a line (a slow drift goes on across
+the change), each side up to the first step in its residuals. A machine
+error that goes on across the change is then kept, however long it is. One
+that starts or ends exactly at the change is indistinguishable from a camera
+change; where the chained shift and the segment's own frames disagree the
+segment's note says so. The first segment is taken for the reference
+camera turned where that fits its red - blue vectors about as well as its
+own model (fewer parameters absorb less of a machine error); a machine
 error that lasts for the whole first segment is indistinguishable from the
 current camera's own offset.
 
@@ -231,7 +236,7 @@ def _step_jump(h_prev: torch.Tensor, h_next: torch.Tensor, ref: torch.Tensor, cu
 
 
 def _focal_term(h: torch.Tensor, ref: torch.Tensor, cur: torch.Tensor, rows: Sequence[torch.Tensor],
-                have: Sequence[int], c: torch.Tensor, window: int, proj: Sequence[bool]) -> Tuple[float, str]:
+                have: Sequence[int], c: torch.Tensor, min_rows: int, proj: Sequence[bool]) -> Tuple[float, str]:
     """The camera's ``Q = L^2 / f^2`` from the steps between the segments' own fits (weighted mean, >= 0)."""
     vals, ws = [], []
     for j in range(1, len(have)):
@@ -245,7 +250,7 @@ def _focal_term(h: torch.Tensor, ref: torch.Tensor, cur: torch.Tensor, rows: Seq
         # from the red - blue vectors, so a long machine error inside the segment cannot pass for the focal term.
         pairs = src.reshape(-1, 2, 2)
         for _ in range(3):
-            jump = _step_jump(h[p], turn_matrix(par, c) @ h[p], ref, cur, rows[p], rows[s])[2]
+            jump = _step_jump(h[p], turn_matrix(par, c) @ h[p], ref, cur, rows[p], rows[s], min_rows)[2]
             par, cov, _ = fit_turn(pairs, cur[rows[s]], c, shift=par[:2] + jump, differences=True)
         var = float(cov[3, 3])
         if math.isfinite(float(par[3])) and var > 0:
@@ -331,7 +336,7 @@ def _step_turn(seg_src: torch.Tensor, seg_cur: torch.Tensor, c: torch.Tensor, q:
 
 
 def _chain(h: torch.Tensor, cov: torch.Tensor, ref: torch.Tensor, cur: torch.Tensor, rows: Sequence[torch.Tensor],
-           have: Sequence[int], c: torch.Tensor, qs: Sequence[float], window: int, n_sigma: float
+           have: Sequence[int], c: torch.Tensor, qs: Sequence[float], min_rows: int, n_sigma: float
            ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, List[str]]:
     """Each later segment = the camera step at its change applied to the previous segment's model.
 
@@ -355,7 +360,8 @@ def _chain(h: torch.Tensor, cov: torch.Tensor, ref: torch.Tensor, cur: torch.Ten
         # red - blue vectors of the whole segment (a machine error moves both disks alike and cancels there).
         turn, how = full, ""
         for _ in range(4):
-            n_b, n_a, jump, var = _step_jump(h[p], turn_matrix(turn, c) @ h[p], ref, cur, rows[p], rows[s])
+            n_b, n_a, jump, var = _step_jump(h[p], turn_matrix(turn, c) @ h[p], ref, cur, rows[p], rows[s],
+                                             min_rows)
             turn, how = _step_turn(seg_src, cur[rows[s]], c, q, turn[:2] + jump)
         win = turn
         h[s] = turn_matrix(win, c) @ h[p]
@@ -385,7 +391,7 @@ def fit_segment_cameras(
     valid: torch.Tensor, segment: torch.Tensor, frame: torch.Tensor, image_size: Tuple[int, int], *,
     model: str = "auto", chain: bool = True, focal_px: Optional[float] = None, turn_ratio: float = 1.25,
     f_crit: float = 10.0,
-    window: int = 10, n_sigma: float = 3.0, fit_options: Optional[Mapping[str, object]] = None,
+    min_rows: int = 3, n_sigma: float = 3.0, fit_options: Optional[Mapping[str, object]] = None,
 ) -> SegmentCameras:
     """Fit one camera model per segment and chain each to the one before.
 
@@ -411,7 +417,9 @@ def fit_segment_cameras(
             parameters and the focal term of the steps) when that leaves a
             median residual at most ``turn_ratio`` times the homography's
             (+ 0.005 px): fewer parameters absorb less of a machine error.
-        window: frames on each side of a change that set the chained level.
+        min_rows: fewest frames on each side of a change that set the chained
+            level; more are used up to the first step in the residuals
+            (a machine error that starts or ends there).
         n_sigma: a chained level that differs from the segment's own fit by
             more than this many standard errors gets a note.
         fit_options: extra keyword arguments of :func:`fit_camera_model`.
@@ -421,7 +429,7 @@ def fit_segment_cameras(
         nearest earlier (else later) segment's model.
     """
     check_choice(model, "model", CAMERA_MODELS)
-    check_number(window, "window", minimum=1, integer=True)
+    check_number(min_rows, "min_rows", minimum=1, integer=True)
     check_number(n_sigma, "n_sigma", minimum=0.0, strict=True)
     if focal_px is not None:
         check_number(focal_px, "focal_px", minimum=0.0, strict=True)
@@ -474,7 +482,7 @@ def fit_segment_cameras(
             if focal_px is not None:
                 q, q_note = (L_PX / float(focal_px)) ** 2, f"steps as camera turns with the given focal length {focal_px:g} px"
             else:
-                q, q_note = _focal_term(h, ref, cur, rows, have, c, window, proj)
+                q, q_note = _focal_term(h, ref, cur, rows, have, c, min_rows, proj)
         if first_turn:
             # Whatever its own fit chose (a long machine error can make a larger model fit better), the first
             # segment is taken for the reference camera turned where that fits about as well.
@@ -491,7 +499,7 @@ def fit_segment_cameras(
                 notes[first] = note_own + f" (not a camera turn: {why})"
     if chain and len(have) > 1:
         qs = [q if proj[k] else 0.0 for k in range(len(have))]
-        h, cov, step_se, lines = _chain(h, cov, ref, cur, rows, have, c, qs, window, n_sigma)
+        h, cov, step_se, lines = _chain(h, cov, ref, cur, rows, have, c, qs, min_rows, n_sigma)
         for k in range(1, len(have)):
             s_, p_ = have[k], have[k - 1]
             models[s_] = "homography" if (qs[k] > 0 or models[p_] == "homography") else models[p_]

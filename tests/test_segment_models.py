@@ -11,6 +11,8 @@ from dataclasses import replace
 import pytest
 import torch
 
+from e2h_torch._camera_turn import L_PX, fit_turn, turn_matrix
+from e2h_torch.camera_models import apply_model
 from e2h_torch.changes import CameraChange
 from e2h_torch.pinhole import PinholeCamera
 from e2h_torch.pose import ReferencePose, estimate_offset, warp_frames
@@ -106,18 +108,52 @@ MACHINE_ERRORS = {
     "most of a segment": lambda t: ((t >= 62) & (t < 97)).double() * 0.05,
     "across the change": lambda t: ((t >= 40) & (t < 62)).double() * 0.05,
     "drift": lambda t: 0.02 * t / (len(t) - 1),
+    "drift and a stretch": lambda t: 0.02 * t / (len(t) - 1) + ((t >= 70) & (t < 80)).double() * 0.05,
 }
 
 
+@pytest.mark.parametrize("focal_px", [1400.0, None])
 @pytest.mark.parametrize("case", list(MACHINE_ERRORS))
-def test_machine_errors_are_kept_with_the_homography(sweep, case):
+def test_machine_errors_are_kept_with_the_homography(sweep, case, focal_px):
     ref_cfg, _, ref, cur = sweep
     mm = ref_cfg.mm_per_px
     inj = MACHINE_ERRORS[case](torch.arange(len(cur), dtype=torch.float64))
-    pose = ReferencePose(ref, (H, W), offset=0, camera_model="auto", focal_px=1400.0)
+    pose = ReferencePose(ref, (H, W), offset=0, camera_model="auto", focal_px=focal_px)
     kept = _kept(pose(cur).corrected, pose(_inject(cur, inj, mm)).corrected, inj, mm)
-    low = 0.75 if case == "drift" else 0.9  # the drift's part in the segment's turn is absorbed (measured 0.81)
-    assert low <= kept <= 1.1, kept
+    assert 0.9 <= kept <= 1.1, kept
+
+
+def test_turn_and_focal_term_from_red_blue_vectors_ignore_machine_errors():
+    # Points of a camera turn (f = 1400 px) with a different machine error in every frame (both disks moved
+    # alike): the red - blue fit recovers the turn and the focal term exactly, the position fit does not.
+    g = torch.Generator().manual_seed(5)
+    c = torch.tensor([639.5, 359.5], dtype=torch.float64)
+    true = torch.tensor([4.9, -2.8, 0.007, (L_PX / 1400.0) ** 2], dtype=torch.float64)
+    red = torch.rand(60, 2, generator=g, dtype=torch.float64) * torch.tensor([900.0, 500.0]) + 190.0
+    ref = torch.stack([red, red + torch.tensor([-120.0, 60.0], dtype=torch.float64)], 1)  # (60, 2 disks, 2)
+    cur = apply_model(turn_matrix(true, c)[None], ref.reshape(1, -1, 2))[0].reshape(60, 2, 2)
+    cur = cur + 0.3 * torch.randn(60, 1, 2, generator=g, dtype=torch.float64)
+    par, cov, _ = fit_turn(ref, cur, c, shift=true[:2], differences=True)
+    torch.testing.assert_close(par[2:], true[2:], atol=1e-9, rtol=0)
+    assert float(cov[2, 2]) > 0 and float(cov[3, 3]) > 0 and float(cov[0, 0]) == 0
+    by_pos, _, _ = fit_turn(ref.reshape(-1, 2), cur.reshape(-1, 2), c, shift=true[:2])
+    assert abs(float(by_pos[2] - true[2])) > 1e-5
+
+
+def test_camera_turn_is_the_rotation_of_a_pinhole_camera():
+    # K R K^-1 of a turn about the camera centre (principal point at the image centre).
+    c = torch.tensor([639.5, 359.5], dtype=torch.float64)
+    f = 1400.0
+    omega = torch.tensor([0.003, -0.005, 0.007], dtype=torch.float64)  # about x (tilt), y (pan), z (roll)
+    wx = torch.tensor([[0.0, -omega[2], omega[1]], [omega[2], 0.0, -omega[0]], [-omega[1], omega[0], 0.0]],
+                      dtype=torch.float64)
+    k = torch.tensor([[f, 0.0, c[0]], [0.0, f, c[1]], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    want = k @ torch.linalg.matrix_exp(wx) @ torch.linalg.inv(k)
+    par = torch.tensor([f * omega[1], -f * omega[0], omega[2], (L_PX / f) ** 2], dtype=torch.float64)
+    got = turn_matrix(par, c)
+    torch.testing.assert_close(got / got[2, 2], want / want[2, 2], atol=1e-9, rtol=1e-10)
+    rigid = turn_matrix(torch.tensor([2.0, -1.0, 0.01, 0.0], dtype=torch.float64), c)
+    assert float(rigid[2, :2].abs().max()) == 0.0  # Q = 0: a rigid change
 
 
 def test_rigid_model_absorbs_a_long_machine_error(sweep):
