@@ -312,26 +312,62 @@ def select_models(ref: torch.Tensor, cur: torch.Tensor, groups: Sequence[torch.T
     return out
 
 
+def _turn_by_positions(seg_src: torch.Tensor, seg_cur: torch.Tensor, c: torch.Tensor, par: torch.Tensor,
+                       t: torch.Tensor) -> Tuple[float, float]:
+    """The turn of a step from the positions, a line in time taken out: ``(theta rad, variance)``.
+
+    One Gauss-Newton step in ``theta`` from ``par`` (4,) on the residuals of
+    the (M, 2, 2) points ``seg_cur`` against the step applied to ``seg_src``
+    (2M, 2), with a line in time ``t`` (M,) per coordinate, shared by both
+    disks, removed from the residuals and from their derivative: a machine
+    error that drifts along a line does not pull the turn.
+    """
+    m = seg_cur.shape[0]
+
+    def mapped(th: torch.Tensor) -> torch.Tensor:
+        full = torch.cat([par[:2], th.reshape(1), par[3:]])
+        return apply_model(turn_matrix(full, c)[None], seg_src[None])[0].reshape(m, 2, 2)
+
+    th0 = par[2].clone()
+    r = seg_cur - mapped(th0)
+    g = torch.func.jacrev(mapped)(th0)  # (M, 2, 2)
+    x = torch.stack([torch.ones_like(t), t - t.mean()], 1)  # (M, 2)
+    proj = x @ torch.linalg.pinv(x)  # (M, M)
+
+    def detrend(v: torch.Tensor) -> torch.Tensor:
+        return v - torch.einsum("ij,jk->ik", proj, v.mean(1))[:, None, :]
+
+    r_t, g_t = detrend(r), detrend(g)
+    gg = float((g_t * g_t).sum())
+    if not gg > 0:
+        return float(th0), math.inf
+    d = float((g_t * r_t).sum()) / gg
+    v = robust_var((r_t - g_t * d).reshape(-1, 2))
+    return float(th0) + d, float(v.mean()) / gg
+
+
 def _step_turn(seg_src: torch.Tensor, seg_cur: torch.Tensor, c: torch.Tensor, q: float, shift: torch.Tensor,
-               agree: float = 2.0) -> Tuple[torch.Tensor, str]:
+               t: torch.Tensor, agree: float = 2.0) -> Tuple[torch.Tensor, str]:
     """The turn of a camera step over a whole segment, with its shift held: (params (4,), how it was set).
 
     ``seg_src`` (2M, 2): the previous map of the segment's reference points;
-    ``seg_cur`` (M, 2, 2) the current ones. The turn from the red - blue
-    vectors is immune to machine errors (both disks moved alike); the one
-    from the positions has the field as its lever and is several times less
-    noisy, but a machine error inside the segment pulls it. Where the two
-    agree within ``agree`` standard errors of their difference, their
-    inverse-variance mean is taken, otherwise the red - blue one.
+    ``seg_cur`` (M, 2, 2) the current ones; ``t`` (M,) their times. The turn
+    from the red - blue vectors is immune to machine errors (both disks moved
+    alike); the one from the positions (:func:`_turn_by_positions`, immune
+    to a drift along a line) has the field as its lever and is several times
+    less noisy, but a machine error that jumps inside the segment pulls it.
+    Where the two agree within ``agree`` standard errors of their
+    difference, their inverse-variance mean is taken, otherwise the red -
+    blue one.
     """
     by_diff, cov_d, _ = fit_turn(seg_src.reshape(-1, 2, 2), seg_cur, c, q=q, shift=shift, differences=True)
-    by_pos, cov_p, _ = fit_turn(seg_src, seg_cur.reshape(-1, 2), c, q=q, shift=shift)
-    v_d, v_p = float(cov_d[2, 2]), float(cov_p[2, 2])
-    gap = float(by_pos[2] - by_diff[2])
-    if not (v_d > 0 and v_p > 0) or abs(gap) > agree * math.sqrt(v_d + v_p):
+    th_p, v_p = _turn_by_positions(seg_src, seg_cur, c, by_diff, t)
+    v_d = float(cov_d[2, 2])
+    gap = th_p - float(by_diff[2])
+    if not (v_d > 0 and 0 < v_p < math.inf) or abs(gap) > agree * math.sqrt(v_d + v_p):
         return by_diff, "from the red - blue vectors of the whole segment"
     out = by_diff.clone()
-    out[2] = (by_diff[2] / v_d + by_pos[2] / v_p) / (1.0 / v_d + 1.0 / v_p)
+    out[2] = (by_diff[2] / v_d + th_p / v_p) / (1.0 / v_d + 1.0 / v_p)
     return out, "from the whole segment (its red - blue vectors and positions agree)"
 
 
@@ -362,7 +398,7 @@ def _chain(h: torch.Tensor, cov: torch.Tensor, ref: torch.Tensor, cur: torch.Ten
         for _ in range(4):
             n_b, n_a, jump, var = _step_jump(h[p], turn_matrix(turn, c) @ h[p], ref, cur, rows[p], rows[s],
                                              min_rows)
-            turn, how = _step_turn(seg_src, cur[rows[s]], c, q, turn[:2] + jump)
+            turn, how = _step_turn(seg_src, cur[rows[s]], c, q, turn[:2] + jump, rows[s].to(torch.float64))
         win = turn
         h[s] = turn_matrix(win, c) @ h[p]
         h[s] = h[s] / h[s][2, 2]
