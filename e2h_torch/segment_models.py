@@ -180,7 +180,7 @@ def _clean_length(e: torch.Tensor, min_rows: int = 3, z_max: float = 5.0) -> int
 
     ``e`` runs from a change outwards (one row per frame: the residual both
     disks share). Each split is tested by a line + step fit (the step's
-    ``|z| > z_max`` against the noise of the first differences); the series
+    ``|t| > z_max`` against that fit's residual scatter); the series
     is cut at the most significant step and tested again, so a drift (a line)
     is no step, and a machine error that starts or ends inside the stretch
     ends it.
@@ -188,14 +188,13 @@ def _clean_length(e: torch.Tensor, min_rows: int = 3, z_max: float = 5.0) -> int
     n = int(e.shape[0])
     while n >= 2 * min_rows:
         x = e[:n]
-        d = x[1:] - x[:-1]
-        sig = (1.4826 * (d - d.median(0).values).abs().median(0).values / math.sqrt(2.0)).clamp_min(1e-4)
         t = torch.arange(n, dtype=torch.float64)
         ks = torch.arange(min_rows, n - min_rows + 1)
         step = (t[None, :] >= ks[:, None]).to(torch.float64)  # (K, n)
         design = torch.stack([torch.ones_like(step), t.expand_as(step), step], -1)  # (K, n, 3)
         gram_inv = torch.linalg.inv(design.transpose(1, 2) @ design)
         coef = gram_inv @ design.transpose(1, 2) @ x  # (K, 3, 2)
+        sig = ((x - design @ coef).square().sum(1) / (n - 3)).sqrt().clamp_min(1e-6)  # (K, 2)
         z = (coef[:, 2].abs() / (sig * gram_inv[:, 2, 2, None].sqrt())).amax(-1)
         k = int(torch.argmax(z))
         if float(z[k]) <= z_max:
@@ -591,8 +590,9 @@ def correct_with_models(cur_red: torch.Tensor, cur_blue: torch.Tensor, h: torch.
 
 
 def _step_at_changes(ref: torch.Tensor, cur: torch.Tensor, valid: torch.Tensor, cuts: Sequence[int],
-                     image_size: Tuple[int, int], model: str) -> Tuple[torch.Tensor, torch.Tensor, List[str]]:
-    """Local rigid step (dtheta_deg, dx_px, dy_px) and its SE at each cut between neighbouring segment models."""
+                     image_size: Tuple[int, int], model: str
+                     ) -> Tuple[torch.Tensor, torch.Tensor, List[str], torch.Tensor]:
+    """Local rigid step (dtheta_deg, dx_px, dy_px), its SE, the models and Chow's F at each cut."""
     n = ref.shape[0]
     edges = [0] + list(cuts) + [n]
     groups = [torch.arange(a, b)[valid[a:b]] for a, b in zip(edges[:-1], edges[1:])]
@@ -610,13 +610,38 @@ def _step_at_changes(ref: torch.Tensor, cur: torch.Tensor, valid: torch.Tensor, 
     va, sa = local_rigid(fit.h[:-1].cpu(), pt, h_img, w_img, cov_h=fit.cov_h[:-1].cpu(), direction_deg=an)
     vb, sb = local_rigid(fit.h[1:].cpu(), pt, h_img, w_img, cov_h=fit.cov_h[1:].cpu(), direction_deg=an)
     order = [2, 0, 1]
-    return (vb - va)[:, order], (sa.square() + sb.square()).sqrt()[:, order], list(fit.model)
+    chow = torch.tensor([_chow(ref, cur, groups[k], groups[k + 1], fit.model[k], fit.model[k + 1])
+                         for k in range(len(cuts))], dtype=torch.float64)
+    return (vb - va)[:, order], (sa.square() + sb.square()).sqrt()[:, order], list(fit.model), chow
+
+
+def _chow(ref: torch.Tensor, cur: torch.Tensor, left: torch.Tensor, right: torch.Tensor, model_l: str,
+          model_r: str) -> float:
+    """Chow's F: do two maps (one per side of a change) fit decisively better than one over both?
+
+    The smaller of the two sides' models is fitted to each side and to both
+    together; ``F = ((RSS_joint - RSS_l - RSS_r) / k) / ((RSS_l + RSS_r) /
+    (2 n - 2 k))`` with the plain residual sums (``n`` correspondences, ``k``
+    parameters). A smooth drift of the per-frame rigid fits under one
+    homography gives ``F`` near 1; a camera change, however noisy the frames
+    (vibration), a large one.
+    """
+    m = MODELS[min(MODELS.index(model_l), MODELS.index(model_r))]
+    sides = _fit_groups(ref, cur, [left, right], m, ["left", "right"])
+    joint = _fit_groups(ref, cur, [torch.cat([left, right])], m, ["both"])
+    k = N_PARAMS[m]
+    rss_s = float(sides.residuals.square().sum())
+    rss_j = float(joint.residuals.square().sum())
+    dof = 2 * int(sides.n_points.sum()) - 2 * k
+    if dof <= 0 or rss_s <= 0:
+        return math.inf if rss_j > rss_s else 0.0
+    return ((rss_j - rss_s) / k) / (rss_s / dof)
 
 
 def confirm_changes(
     ref_red: torch.Tensor, ref_blue: torch.Tensor, cur_red: torch.Tensor, cur_blue: torch.Tensor,
     valid: torch.Tensor, changes: Sequence[CameraChange], image_size: Tuple[int, int], *, model: str = "auto",
-    n_sigma: float = 5.0, min_step: Sequence[float] = (0.05, 0.5, 0.5),
+    n_sigma: float = 5.0, min_step: Sequence[float] = (0.05, 0.5, 0.5), f_crit: float = 25.0,
 ) -> Tuple[List[CameraChange], List[str]]:
     """Keep the changes at which the neighbouring segments' camera models differ.
 
@@ -624,10 +649,14 @@ def confirm_changes(
     ``auto`` where an explicit one is not supported by a short stretch); the
     step is the difference of their local rigid equivalents at the target's
     position at the change, ``(dtheta_deg, dx_px, dy_px)``. A change stays
-    when, in any channel, ``|step| > max(n_sigma * SE, min_step)``; otherwise
-    the least significant such change is dropped and the rest are tested
-    again. Under a homography the per-frame rigid fits drift as the target
-    sweeps the field; the two segment models then agree at the change.
+    when, in some channel, ``|step| > min_step``, and the step is
+    significant: ``|step| > n_sigma * SE`` in some channel, or two maps fit
+    the two sides decisively better than one over both (Chow's ``F >
+    f_crit``, :func:`_chow`: the test that holds up when vibration makes the
+    segment models' standard errors large). Otherwise the least significant
+    such change is dropped and the rest are tested again. Under a homography
+    the per-frame rigid fits drift as the target sweeps the field; the two
+    segment models then agree at the change.
 
     Returns:
         ``(kept changes, one line per dropped change)``.
@@ -642,12 +671,15 @@ def confirm_changes(
     ms = torch.as_tensor(list(min_step), dtype=torch.float64)
     fit_model = "auto" if model != "rigid" else "rigid"
     while kept:
-        step, se, models = _step_at_changes(ref, cur, valid, [c.index for c in kept], image_size, fit_model)
-        z = (step.abs() / torch.maximum(n_sigma * se, ms)).amax(1)
+        step, se, models, chow = _step_at_changes(ref, cur, valid, [c.index for c in kept], image_size, fit_model)
+        size = (step.abs() / ms.clamp_min(1e-12)).amax(1)
+        signif = torch.maximum((step.abs() / (n_sigma * se).clamp_min(1e-12)).amax(1), chow / f_crit)
+        z = torch.minimum(size, signif)
         k = int(torch.argmin(z))
         if float(z[k]) > 1.0:
             break
         c = kept.pop(k)
         dropped.append(f"frame {c.frame}: the {models[k]} and {models[k + 1]} models on its two sides agree there "
-                       f"(step {float(step[k, 1]):+.3f}, {float(step[k, 2]):+.3f} px, {float(step[k, 0]):+.4f} deg)")
+                       f"(step {float(step[k, 1]):+.3f}, {float(step[k, 2]):+.3f} px, {float(step[k, 0]):+.4f} deg; "
+                       f"Chow F = {float(chow[k]):.1f})")
     return kept, dropped

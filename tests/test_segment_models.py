@@ -92,6 +92,17 @@ def test_a_change_the_segment_models_agree_on_is_dropped(sweep):
     assert kept == [real] and len(dropped) == 1 and "frame 25" in dropped[0]
 
 
+def test_a_real_bump_under_vibration_is_kept():
+    # Untilted camera, vibration 0.3 px: the segment models' standard errors are large, but two maps fit the
+    # two sides far better than one (Chow's F), so the 1.5 px bump stays, as with the rigid model.
+    base = RunConfig(program="shift_rotate", duration_s=4.0)
+    ref = measured_track(base, 161, 0.02)
+    cur = measured_track(replace(base, seed=61, bump_frame=61, bump=(0.0, 1.5, 0.0), vibration_px=0.3), 261, 0.02)
+    for model in ("rigid", "auto"):
+        res = ReferencePose(ref, (H, W), offset=0, camera_model=model)(cur)
+        assert [c.frame for c in res.changes] == [61], (model, res.changes, res.dropped_changes)
+
+
 def _inject(track: Track, mm: torch.Tensor, mm_per_px: float) -> Track:
     px = (mm / mm_per_px)[:, None] * torch.tensor([1.0, 0.0], dtype=torch.float64)
     return replace(track, red=track.red + px, blue=track.blue + px)
