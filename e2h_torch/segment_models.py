@@ -627,6 +627,8 @@ def _chow(ref: torch.Tensor, cur: torch.Tensor, left: torch.Tensor, right: torch
     (vibration), a large one.
     """
     m = MODELS[min(MODELS.index(model_l), MODELS.index(model_r))]
+    if m not in CAMERA_MODELS:  # a side with points in one spot (or a single frame): no evidence either way
+        return 0.0
     sides = _fit_groups(ref, cur, [left, right], m, ["left", "right"])
     joint = _fit_groups(ref, cur, [torch.cat([left, right])], m, ["both"])
     k = N_PARAMS[m]

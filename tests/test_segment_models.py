@@ -258,6 +258,10 @@ def test_degenerate_segments_never_give_nan():
     cams = fit_segment_cameras(rr, rb, cr, cb, valid, seg, torch.arange(6), (H, W), model="auto")
     torch.testing.assert_close(cams.h[1], cams.h[0])
     assert "no frame" in cams.reason[1]
+    # A change one frame before the end (a side of one frame, points in one spot) is tested, not an error.
+    last = CameraChange(index=5, frame=5, time_s=0.2, dtheta_deg=0.0, dx_px=1.0, dy_px=0.0)
+    kept, dropped = confirm_changes(rr, rb, cr, cb, torch.ones(6, dtype=torch.bool), [last], (H, W))
+    assert kept == [] and len(dropped) == 1 and "frame 5" in dropped[0]
 
 
 def test_non_rigid_model_needs_segments_mode():
