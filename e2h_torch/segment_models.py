@@ -236,7 +236,13 @@ def _step_jump(h_prev: torch.Tensor, h_next: torch.Tensor, ref: torch.Tensor, cu
 
 def _focal_term(h: torch.Tensor, ref: torch.Tensor, cur: torch.Tensor, rows: Sequence[torch.Tensor],
                 have: Sequence[int], c: torch.Tensor, min_rows: int, proj: Sequence[bool]) -> Tuple[float, str]:
-    """The camera's ``Q = L^2 / f^2`` from the steps between the segments' own fits (weighted mean, >= 0)."""
+    """The camera's ``Q = L^2 / f^2`` from the camera steps into the homography segments.
+
+    Each step's turn and focal term are fitted to the red - blue vectors of
+    its segment with the shift held at the change's (:func:`_step_jump`), so
+    a machine error inside the segment cannot pass for the focal term; the
+    result is their inverse-variance mean, at least 0.
+    """
     vals, ws = [], []
     for j in range(1, len(have)):
         if not proj[j]:
