@@ -521,7 +521,8 @@ def fit_segment_cameras(
     for _ in range(2 if (steps_turn and first_turn and focal_px is None) else 1):
         if steps_turn:
             if focal_px is not None:
-                q, q_note = (L_PX / float(focal_px)) ** 2, f"steps as camera turns with the given focal length {focal_px:g} px"
+                q = (L_PX / float(focal_px)) ** 2
+                q_note = f"steps as camera turns with the given focal length {focal_px:g} px"
             else:
                 q, q_note = _focal_term(h, ref, cur, rows, have, c, min_rows, proj)
         if first_turn:
