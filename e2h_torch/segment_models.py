@@ -16,16 +16,21 @@ change to a single segment's fit when it lasts for most of the segment. The
 camera only changes at the detected changes, so each later segment is
 *chained* to the one before (:func:`fit_segment_cameras`): the previous
 segment's map followed by a camera step measured at the change. The step of
-a homography segment is a small turn of a pinhole camera about its centre
-(:func:`~e2h_torch._camera_turn.turn_matrix`: shift, roll and the focal term), other models take a
-rigid step. Its shift comes from ``window`` frames on each side of the change,
-where the residual after the change must equal the one before it; its turn
-from the whole segment. A machine error that goes on across the change is
-then kept, however long it is. One that starts or ends exactly at the change
-is indistinguishable from a camera change; where the chained shift and the
-segment's own frames disagree the segment's note says so. The first segment
-is taken for the reference camera turned where that fits about as well as
-its own model (fewer parameters absorb less of a machine error); a machine
+a homography segment is a turn of a pinhole camera about its centre
+(:func:`~e2h_torch._camera_turn.turn_matrix`: shift, roll and the focal
+term), other models take a rigid step. A machine error moves both disks
+alike, so it leaves each frame's red - blue vector as it is: the step's
+turn and the focal term come from the red - blue vectors of the whole
+segment (with the positions where both agree). The step's shift comes from
+the frames on each side of the change, where the residual after the change
+must go on from the one before it along a line (a slow drift goes on across
+the change), each side up to the first step in its residuals. A machine
+error that goes on across the change is then kept, however long it is. One
+that starts or ends exactly at the change is indistinguishable from a camera
+change; where the chained shift and the segment's own frames disagree the
+segment's note says so. The first segment is taken for the reference
+camera turned where that fits its red - blue vectors about as well as its
+own model (fewer parameters absorb less of a machine error); a machine
 error that lasts for the whole first segment is indistinguishable from the
 current camera's own offset.
 
@@ -120,9 +125,124 @@ def _fit_groups(ref: torch.Tensor, cur: torch.Tensor, groups: Sequence[torch.Ten
     return fit_camera_model(r, c, mask=m, model=model, segments=list(labels), **fit_options)
 
 
+def _tukey(e: torch.Tensor) -> torch.Tensor:
+    """Tukey biweights (N,) of (N, 2) residuals (the part both disks share, as a machine error moves them)."""
+    sig = (1.4826 * (e - e.median(0).values).abs().median(0).values).clamp_min(1e-4)
+    u = (e / (4.685 * sig)).square().sum(-1).clamp(max=1.0)
+    return ((1.0 - u).square()).clamp_min(1e-6)
+
+
+def _jump(r_b: torch.Tensor, r_a: torch.Tensor, t_b: torch.Tensor, t_a: torch.Tensor, iterations: int = 5
+          ) -> Tuple[torch.Tensor, ...]:
+    """The jump (2,) at a change of residuals that go on along a line, and its variance (2,).
+
+    ``r_b``, ``r_a``: (N, 2, 2) residuals [frame, disk, xy] before and after
+    the change at times ``t_b``, ``t_a`` (N,). A level per side and disk, one
+    slope per coordinate shared by both sides, fitted with Tukey weights per
+    frame on the part both disks share (a machine error moves them alike; a
+    short one inside a side is an outlier there). The jump is the difference
+    of the two sides' lines at one time.
+    """
+    r = torch.cat([r_b, r_a])
+    t = torch.cat([t_b, t_a]).to(torch.float64)
+    side = torch.cat([torch.zeros(len(t_b), dtype=torch.bool), torch.ones(len(t_a), dtype=torch.bool)])
+    # Start from the sides' medians (no slope), so that the first weights already drop a machine error that
+    # covers a minority of a side.
+    med = torch.where(side[:, None, None], r_a.median(0).values, r_b.median(0).values)
+    w = _tukey((r - med).mean(1))
+    for it in range(iterations + 1):
+        stats = []
+        for m in (~side, side):
+            ws = w[m] / w[m].sum()
+            tm = (ws * t[m]).sum()
+            rm = (ws[:, None, None] * r[m]).sum(0)
+            stats.append((tm, rm))
+        d = torch.where(side, t - stats[1][0], t - stats[0][0])
+        centred = r - torch.where(side[:, None, None], stats[1][1], stats[0][1])
+        sxx = 2.0 * float((w * d * d).sum())
+        slope = ((w * d)[:, None, None] * centred).sum((0, 1)) / sxx if sxx > 0 else torch.zeros(2, dtype=torch.float64)
+        fitted = centred - slope * d[:, None, None]
+        if it == iterations:
+            break
+        w = _tukey(fitted.mean(1))
+    v = robust_var(fitted.reshape(-1, 2))
+    (tb, lb), (ta, la) = stats
+    gap = float(ta - tb)
+    n_b, n_a = float(w[~side].sum()), float(w[side].sum())
+    var_b = v / sxx * gap * gap if sxx > 0 else torch.zeros(2, dtype=torch.float64)
+    jump = (la - lb).mean(0) - slope * gap
+    var_jump = v * (0.5 / n_b + 0.5 / n_a) + var_b
+    return jump, var_jump
+
+
+def _clean_length(e: torch.Tensor, min_rows: int = 3, z_max: float = 5.0) -> int:
+    """Rows from the start of (N, 2) residuals before the first step in them.
+
+    ``e`` runs from a change outwards (one row per frame: the residual both
+    disks share). Each split is tested by a line + step fit (the step's
+    ``|t| > z_max`` against that fit's residual scatter); the series
+    is cut at the most significant step and tested again, so a drift (a line)
+    is no step, and a machine error that starts or ends inside the stretch
+    ends it.
+    """
+    n = int(e.shape[0])
+    while n >= 2 * min_rows:
+        x = e[:n]
+        t = torch.arange(n, dtype=torch.float64)
+        ks = torch.arange(min_rows, n - min_rows + 1)
+        step = (t[None, :] >= ks[:, None]).to(torch.float64)  # (K, n)
+        design = torch.stack([torch.ones_like(step), t.expand_as(step), step], -1)  # (K, n, 3)
+        gram_inv = torch.linalg.inv(design.transpose(1, 2) @ design)
+        coef = gram_inv @ design.transpose(1, 2) @ x  # (K, 3, 2)
+        sig = ((x - design @ coef).square().sum(1) / (n - 3)).sqrt().clamp_min(1e-6)  # (K, 2)
+        z = (coef[:, 2].abs() / (sig * gram_inv[:, 2, 2, None].sqrt())).amax(-1)
+        k = int(torch.argmax(z))
+        if float(z[k]) <= z_max:
+            break
+        n = int(ks[k])
+    return n
+
+
+def _step_jump(h_prev: torch.Tensor, h_next: torch.Tensor, ref: torch.Tensor, cur: torch.Tensor,
+               before: torch.Tensor, after: torch.Tensor, min_rows: int = 3
+               ) -> Tuple[int, int, torch.Tensor, torch.Tensor]:
+    """How far the estimate of a camera step is off, the machine error carried across the change.
+
+    ``before`` and ``after`` are the rows (index tensors, in order; the row
+    number stands for time) of the segments before and after the change. The
+    residuals of the previous map ``h_prev`` (3 x 3) before the change and of
+    the estimate ``h_next`` of the map after it are taken for a machine error
+    that goes on smoothly across the change (:func:`_jump`: a line on each
+    side with one shared slope, so a slow drift is carried on instead of being
+    taken for the camera step); what jumps at the change is the estimate's
+    error. Each side's line runs from the change to the first step in its
+    residuals (:func:`_clean_length`): a machine error that starts or ends
+    there is not carried across.
+
+    Returns:
+        ``(rows used before, rows used after, jump (2,) px, its variance (2,))``:
+        ``h_next``'s shift must grow by ``jump``.
+    """
+    def resid(m: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        return cur[r] - apply_model(m[None], ref[r].reshape(1, -1, 2))[0].reshape(-1, 2, 2)
+
+    r_b, r_a = resid(h_prev, before), resid(h_next, after)
+    n_b = max(_clean_length(r_b.mean(1).flip(0), min_rows), min(min_rows, len(before)))
+    n_a = max(_clean_length(r_a.mean(1), min_rows), min(min_rows, len(after)))
+    t_b, t_a = before.to(torch.float64), after.to(torch.float64)
+    jump, var = _jump(r_b[-n_b:], r_a[:n_a], t_b[-n_b:], t_a[:n_a])
+    return n_b, n_a, jump, var
+
+
 def _focal_term(h: torch.Tensor, ref: torch.Tensor, cur: torch.Tensor, rows: Sequence[torch.Tensor],
-                have: Sequence[int], c: torch.Tensor, window: int, proj: Sequence[bool]) -> Tuple[float, str]:
-    """The camera's ``Q = L^2 / f^2`` from the steps between the segments' own fits (weighted mean, >= 0)."""
+                have: Sequence[int], c: torch.Tensor, min_rows: int, proj: Sequence[bool]) -> Tuple[float, str]:
+    """The camera's ``Q = L^2 / f^2`` from the camera steps into the homography segments.
+
+    Each step's turn and focal term are fitted to the red - blue vectors of
+    its segment with the shift held at the change's (:func:`_step_jump`), so
+    a machine error inside the segment cannot pass for the focal term; the
+    result is their inverse-variance mean, at least 0.
+    """
     vals, ws = [], []
     for j in range(1, len(have)):
         if not proj[j]:
@@ -131,14 +251,12 @@ def _focal_term(h: torch.Tensor, ref: torch.Tensor, cur: torch.Tensor, rows: Seq
         src = apply_model(h[p][None], ref[rows[s]].reshape(1, -1, 2))[0]
         dst = cur[rows[s]].reshape(-1, 2)
         par, cov, _ = fit_turn(src, dst, c)
-        # Hold the shift at the change's (continuity of the machine error) so a long machine error inside the
-        # segment cannot pass for the focal term.
-        before, after = rows[p][-window:], rows[s][:window]
-        m_before = (cur[before] - apply_model(h[p][None], ref[before].reshape(1, -1, 2))[0].reshape(-1, 2, 2)).mean(0)
-        w_src = (apply_model(h[p][None], ref[after].reshape(1, -1, 2))[0].reshape(-1, 2, 2) + m_before).reshape(-1, 2)
-        for _ in range(2):
-            win, _, _ = fit_turn(w_src, cur[after].reshape(-1, 2), c, q=float(par[3]), theta=float(par[2]))
-            par, cov, _ = fit_turn(src, dst, c, shift=win[:2])
+        # Hold the shift at the change's (continuity of the machine error) and take the turn and the focal term
+        # from the red - blue vectors, so a long machine error inside the segment cannot pass for the focal term.
+        pairs = src.reshape(-1, 2, 2)
+        for _ in range(3):
+            jump = _step_jump(h[p], turn_matrix(par, c) @ h[p], ref, cur, rows[p], rows[s], min_rows)[2]
+            par, cov, _ = fit_turn(pairs, cur[rows[s]], c, shift=par[:2] + jump, differences=True)
         var = float(cov[3, 3])
         if math.isfinite(float(par[3])) and var > 0:
             vals.append(float(par[3]))
@@ -199,14 +317,74 @@ def select_models(ref: torch.Tensor, cur: torch.Tensor, groups: Sequence[torch.T
     return out
 
 
+def _turn_by_positions(seg_src: torch.Tensor, seg_cur: torch.Tensor, c: torch.Tensor, par: torch.Tensor,
+                       t: torch.Tensor) -> Tuple[float, float]:
+    """The turn of a step from the positions, a line in time taken out: ``(theta rad, variance)``.
+
+    One Gauss-Newton step in ``theta`` from ``par`` (4,) on the residuals of
+    the (M, 2, 2) points ``seg_cur`` against the step applied to ``seg_src``
+    (2M, 2), with a line in time ``t`` (M,) per coordinate, shared by both
+    disks, removed from the residuals and from their derivative: a machine
+    error that drifts along a line does not pull the turn.
+    """
+    m = seg_cur.shape[0]
+
+    def mapped(th: torch.Tensor) -> torch.Tensor:
+        full = torch.cat([par[:2], th.reshape(1), par[3:]])
+        return apply_model(turn_matrix(full, c)[None], seg_src[None])[0].reshape(m, 2, 2)
+
+    th0 = par[2].clone()
+    r = seg_cur - mapped(th0)
+    g = torch.func.jacrev(mapped)(th0)  # (M, 2, 2)
+    x = torch.stack([torch.ones_like(t), t - t.mean()], 1)  # (M, 2)
+    proj = x @ torch.linalg.pinv(x)  # (M, M)
+
+    def detrend(v: torch.Tensor) -> torch.Tensor:
+        return v - torch.einsum("ij,jk->ik", proj, v.mean(1))[:, None, :]
+
+    r_t, g_t = detrend(r), detrend(g)
+    gg = float((g_t * g_t).sum())
+    if not gg > 0:
+        return float(th0), math.inf
+    d = float((g_t * r_t).sum()) / gg
+    v = robust_var((r_t - g_t * d).reshape(-1, 2))
+    return float(th0) + d, float(v.mean()) / gg
+
+
+def _step_turn(seg_src: torch.Tensor, seg_cur: torch.Tensor, c: torch.Tensor, q: float, shift: torch.Tensor,
+               t: torch.Tensor, agree: float = 2.0) -> Tuple[torch.Tensor, str]:
+    """The turn of a camera step over a whole segment, with its shift held: (params (4,), how it was set).
+
+    ``seg_src`` (2M, 2): the previous map of the segment's reference points;
+    ``seg_cur`` (M, 2, 2) the current ones; ``t`` (M,) their times. The turn
+    from the red - blue vectors is immune to machine errors (both disks moved
+    alike); the one from the positions (:func:`_turn_by_positions`, immune
+    to a drift along a line) has the field as its lever and is several times
+    less noisy, but a machine error that jumps inside the segment pulls it.
+    Where the two agree within ``agree`` standard errors of their
+    difference, their inverse-variance mean is taken, otherwise the red -
+    blue one.
+    """
+    by_diff, cov_d, _ = fit_turn(seg_src.reshape(-1, 2, 2), seg_cur, c, q=q, shift=shift, differences=True)
+    th_p, v_p = _turn_by_positions(seg_src, seg_cur, c, by_diff, t)
+    v_d = float(cov_d[2, 2])
+    gap = th_p - float(by_diff[2])
+    if not (v_d > 0 and 0 < v_p < math.inf) or abs(gap) > agree * math.sqrt(v_d + v_p):
+        return by_diff, "from the red - blue vectors of the whole segment"
+    out = by_diff.clone()
+    out[2] = (by_diff[2] / v_d + th_p / v_p) / (1.0 / v_d + 1.0 / v_p)
+    return out, "from the whole segment (its red - blue vectors and positions agree)"
+
+
 def _chain(h: torch.Tensor, cov: torch.Tensor, ref: torch.Tensor, cur: torch.Tensor, rows: Sequence[torch.Tensor],
-           have: Sequence[int], c: torch.Tensor, qs: Sequence[float], window: int, n_sigma: float
+           have: Sequence[int], c: torch.Tensor, qs: Sequence[float], min_rows: int, n_sigma: float
            ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, List[str]]:
     """Each later segment = the camera step at its change applied to the previous segment's model.
 
-    The step's turn comes from the whole segment, its shift from ``window``
-    frames on each side of the change, where the residual after the change
-    must equal the one before it (the machine error goes on across it).
+    The step's turn comes from the whole segment (:func:`_step_turn`), its
+    shift from the frames on each side of the change (:func:`_step_jump`),
+    where the residual after the change must go on from the one before it
+    (the machine error goes on across it, a slow drift included).
 
     Returns:
         ``(h, cov, step_se (S, 2), one note per later segment)``.
@@ -219,20 +397,17 @@ def _chain(h: torch.Tensor, cov: torch.Tensor, ref: torch.Tensor, cur: torch.Ten
         q = float(qs[j])
         seg_src = apply_model(h[p][None], ref[rows[s]].reshape(1, -1, 2))[0]
         full, _, _ = fit_turn(seg_src, cur[rows[s]].reshape(-1, 2), c, q=q)
-        before, after = rows[p][-window:], rows[s][:window]
-        r_before = cur[before] - apply_model(h[p][None], ref[before].reshape(1, -1, 2))[0].reshape(-1, 2, 2)
-        m_before = r_before.mean(0)  # (2 disks, 2): the machine error seen just before the change
-        v_before = robust_var(r_before.reshape(-1, 2)) / max(int(before.numel()), 1)
-        src = apply_model(h[p][None], ref[after].reshape(1, -1, 2))[0].reshape(-1, 2, 2) + m_before
-        win, cov_t, _ = fit_turn(src.reshape(-1, 2), cur[after].reshape(-1, 2), c, q=q, theta=float(full[2]))
-        # The turn again over the whole segment with the shift held at the change's, then the shift again:
-        # a long machine error inside the segment then cannot move the level.
-        turn, _, _ = fit_turn(seg_src, cur[rows[s]].reshape(-1, 2), c, q=q, shift=win[:2])
-        win, cov_t, _ = fit_turn(src.reshape(-1, 2), cur[after].reshape(-1, 2), c, q=q, theta=float(turn[2]))
+        # The shift from the frames at the change (the machine error carried across it), the turn from the
+        # red - blue vectors of the whole segment (a machine error moves both disks alike and cancels there).
+        turn, how = full, ""
+        for _ in range(4):
+            n_b, n_a, jump, var = _step_jump(h[p], turn_matrix(turn, c) @ h[p], ref, cur, rows[p], rows[s],
+                                             min_rows)
+            turn, how = _step_turn(seg_src, cur[rows[s]], c, q, turn[:2] + jump, rows[s].to(torch.float64))
+        win = turn
         h[s] = turn_matrix(win, c) @ h[p]
         h[s] = h[s] / h[s][2, 2]
-        var = cov_t.diagonal()[:2] + v_before
-        at = ref[before].reshape(1, -1, 2).mean(1, keepdim=True)
+        at = ref[rows[p][-n_b:]].reshape(1, -1, 2).mean(1, keepdim=True)
         prev_var = transfer_se(h[p][None], cov[p][None], at)[0, 0].square()
         cov[s] = cov[p].clone()
         cov[s][2, 2] += float(var[0] + prev_var[0])
@@ -240,9 +415,9 @@ def _chain(h: torch.Tensor, cov: torch.Tensor, ref: torch.Tensor, cur: torch.Ten
         step_se[s] = var.sqrt()
         shift = win[:2] - full[:2]
         z = float((shift.abs() / var.sqrt()).max())
-        note = (f"chained: camera step at the change (turn {math.degrees(float(full[2])):+.4f} deg from the whole "
-                f"segment, shift ({float(win[0]):+.3f}, {float(win[1]):+.3f}) px from {before.numel()} + "
-                f"{after.numel()} frames at the change, {{q}}); the segment's own frames would put the shift "
+        note = (f"chained: camera step at the change (turn {math.degrees(float(turn[2])):+.4f} deg {how}, shift "
+                f"({float(win[0]):+.3f}, {float(win[1]):+.3f}) px from {n_b} + {n_a} frames at the change, {{q}}); "
+                "the segment's own frames would put the shift "
                 f"({float(shift[0]):+.3f}, {float(shift[1]):+.3f}) px away")
         if z > n_sigma:
             note += (f" ({z:.1f} standard errors): a machine error that goes on across the change is kept; one "
@@ -257,7 +432,7 @@ def fit_segment_cameras(
     valid: torch.Tensor, segment: torch.Tensor, frame: torch.Tensor, image_size: Tuple[int, int], *,
     model: str = "auto", chain: bool = True, focal_px: Optional[float] = None, turn_ratio: float = 1.25,
     f_crit: float = 10.0,
-    window: int = 10, n_sigma: float = 3.0, fit_options: Optional[Mapping[str, object]] = None,
+    min_rows: int = 3, n_sigma: float = 3.0, fit_options: Optional[Mapping[str, object]] = None,
 ) -> SegmentCameras:
     """Fit one camera model per segment and chain each to the one before.
 
@@ -283,7 +458,9 @@ def fit_segment_cameras(
             parameters and the focal term of the steps) when that leaves a
             median residual at most ``turn_ratio`` times the homography's
             (+ 0.005 px): fewer parameters absorb less of a machine error.
-        window: frames on each side of a change that set the chained level.
+        min_rows: fewest frames on each side of a change that set the chained
+            level; more are used up to the first step in the residuals
+            (a machine error that starts or ends there).
         n_sigma: a chained level that differs from the segment's own fit by
             more than this many standard errors gets a note.
         fit_options: extra keyword arguments of :func:`fit_camera_model`.
@@ -293,7 +470,7 @@ def fit_segment_cameras(
         nearest earlier (else later) segment's model.
     """
     check_choice(model, "model", CAMERA_MODELS)
-    check_number(window, "window", minimum=1, integer=True)
+    check_number(min_rows, "min_rows", minimum=1, integer=True)
     check_number(n_sigma, "n_sigma", minimum=0.0, strict=True)
     if focal_px is not None:
         check_number(focal_px, "focal_px", minimum=0.0, strict=True)
@@ -335,28 +512,36 @@ def fit_segment_cameras(
     # Steps into a segment whose own model is a homography are camera turns with the camera's focal term.
     proj = [model in ("auto", "homography") and models[k] == "homography" for k in have]
     q, q_note = 0.0, "rigid steps"
-    if chain and any(proj[1:] + [proj[0] and focal_px is not None]):
-        if focal_px is not None:
-            q, q_note = (L_PX / float(focal_px)) ** 2, f"steps as camera turns with the given focal length {focal_px:g} px"
-        else:
-            q, q_note = _focal_term(h, ref, cur, rows, have, c, window, proj)
-    if chain and model in ("auto", "homography") and (proj[0] or any(proj[1:])):
-        # Whatever its own fit chose (a long machine error can make a larger model fit better), the first
-        # segment is taken for the reference camera turned where that fits about as well.
-        first = have[0]
-        turn, turn_cov, ok, why = first_as_turn(h[first], ref[rows[first]], cur[rows[first]], c,
-                                                 q if (any(proj[1:]) or focal_px is not None) else None,
-                                                 turn_ratio)
-        if ok:
-            h[first] = turn
-            cov[first] = turn_cov
-            models[first] = "homography" if float(turn[2, 0].abs() + turn[2, 1].abs()) > 0 else "rigid"
-            notes[first] = f"the reference camera turned (3 parameters and the focal term): {why}"
-        else:
-            notes[first] += f" (not a camera turn: {why})"
+    steps_turn = chain and any(proj[1:] + [proj[0] and focal_px is not None])
+    first_turn = chain and model in ("auto", "homography") and (proj[0] or any(proj[1:]))
+    first = have[0]
+    h_own, cov_own, note_own = h[first].clone(), cov[first].clone(), notes[first]
+    # The focal term is measured through the first segment's map and the first segment is tried as a camera
+    # turn with that focal term: two rounds, so a machine error that its own fit absorbed does not bias it.
+    for _ in range(2 if (steps_turn and first_turn and focal_px is None) else 1):
+        if steps_turn:
+            if focal_px is not None:
+                q = (L_PX / float(focal_px)) ** 2
+                q_note = f"steps as camera turns with the given focal length {focal_px:g} px"
+            else:
+                q, q_note = _focal_term(h, ref, cur, rows, have, c, min_rows, proj)
+        if first_turn:
+            # Whatever its own fit chose (a long machine error can make a larger model fit better), the first
+            # segment is taken for the reference camera turned where that fits about as well.
+            turn, turn_cov, ok, why = first_as_turn(h_own, ref[rows[first]], cur[rows[first]], c,
+                                                     q if (any(proj[1:]) or focal_px is not None) else None,
+                                                     turn_ratio)
+            if ok:
+                h[first] = turn
+                cov[first] = turn_cov
+                models[first] = "homography" if float(turn[2, 0].abs() + turn[2, 1].abs()) > 0 else "rigid"
+                notes[first] = f"the reference camera turned (3 parameters and the focal term): {why}"
+            else:
+                h[first], cov[first] = h_own, cov_own
+                notes[first] = note_own + f" (not a camera turn: {why})"
     if chain and len(have) > 1:
         qs = [q if proj[k] else 0.0 for k in range(len(have))]
-        h, cov, step_se, lines = _chain(h, cov, ref, cur, rows, have, c, qs, window, n_sigma)
+        h, cov, step_se, lines = _chain(h, cov, ref, cur, rows, have, c, qs, min_rows, n_sigma)
         for k in range(1, len(have)):
             s_, p_ = have[k], have[k - 1]
             models[s_] = "homography" if (qs[k] > 0 or models[p_] == "homography") else models[p_]
@@ -412,8 +597,9 @@ def correct_with_models(cur_red: torch.Tensor, cur_blue: torch.Tensor, h: torch.
 
 
 def _step_at_changes(ref: torch.Tensor, cur: torch.Tensor, valid: torch.Tensor, cuts: Sequence[int],
-                     image_size: Tuple[int, int], model: str) -> Tuple[torch.Tensor, torch.Tensor, List[str]]:
-    """Local rigid step (dtheta_deg, dx_px, dy_px) and its SE at each cut between neighbouring segment models."""
+                     image_size: Tuple[int, int], model: str
+                     ) -> Tuple[torch.Tensor, torch.Tensor, List[str], torch.Tensor]:
+    """Local rigid step (dtheta_deg, dx_px, dy_px), its SE, the models and Chow's F at each cut."""
     n = ref.shape[0]
     edges = [0] + list(cuts) + [n]
     groups = [torch.arange(a, b)[valid[a:b]] for a, b in zip(edges[:-1], edges[1:])]
@@ -431,13 +617,40 @@ def _step_at_changes(ref: torch.Tensor, cur: torch.Tensor, valid: torch.Tensor, 
     va, sa = local_rigid(fit.h[:-1].cpu(), pt, h_img, w_img, cov_h=fit.cov_h[:-1].cpu(), direction_deg=an)
     vb, sb = local_rigid(fit.h[1:].cpu(), pt, h_img, w_img, cov_h=fit.cov_h[1:].cpu(), direction_deg=an)
     order = [2, 0, 1]
-    return (vb - va)[:, order], (sa.square() + sb.square()).sqrt()[:, order], list(fit.model)
+    chow = torch.tensor([_chow(ref, cur, groups[k], groups[k + 1], fit.model[k], fit.model[k + 1])
+                         for k in range(len(cuts))], dtype=torch.float64)
+    return (vb - va)[:, order], (sa.square() + sb.square()).sqrt()[:, order], list(fit.model), chow
+
+
+def _chow(ref: torch.Tensor, cur: torch.Tensor, left: torch.Tensor, right: torch.Tensor, model_l: str,
+          model_r: str) -> float:
+    """Chow's F: do two maps (one per side of a change) fit decisively better than one over both?
+
+    The smaller of the two sides' models is fitted to each side and to both
+    together; ``F = ((RSS_joint - RSS_l - RSS_r) / k) / ((RSS_l + RSS_r) /
+    (2 n - 2 k))`` with the plain residual sums (``n`` correspondences, ``k``
+    parameters). A smooth drift of the per-frame rigid fits under one
+    homography gives ``F`` near 1; a camera change, however noisy the frames
+    (vibration), a large one.
+    """
+    m = MODELS[min(MODELS.index(model_l), MODELS.index(model_r))]
+    if m not in CAMERA_MODELS:  # a side with points in one spot (or a single frame): no evidence either way
+        return 0.0
+    sides = _fit_groups(ref, cur, [left, right], m, ["left", "right"])
+    joint = _fit_groups(ref, cur, [torch.cat([left, right])], m, ["both"])
+    k = N_PARAMS[m]
+    rss_s = float(sides.residuals.square().sum())
+    rss_j = float(joint.residuals.square().sum())
+    dof = 2 * int(sides.n_points.sum()) - 2 * k
+    if dof <= 0 or rss_s <= 0:
+        return math.inf if rss_j > rss_s else 0.0
+    return ((rss_j - rss_s) / k) / (rss_s / dof)
 
 
 def confirm_changes(
     ref_red: torch.Tensor, ref_blue: torch.Tensor, cur_red: torch.Tensor, cur_blue: torch.Tensor,
     valid: torch.Tensor, changes: Sequence[CameraChange], image_size: Tuple[int, int], *, model: str = "auto",
-    n_sigma: float = 5.0, min_step: Sequence[float] = (0.05, 0.5, 0.5),
+    n_sigma: float = 5.0, min_step: Sequence[float] = (0.05, 0.5, 0.5), f_crit: float = 25.0,
 ) -> Tuple[List[CameraChange], List[str]]:
     """Keep the changes at which the neighbouring segments' camera models differ.
 
@@ -445,10 +658,14 @@ def confirm_changes(
     ``auto`` where an explicit one is not supported by a short stretch); the
     step is the difference of their local rigid equivalents at the target's
     position at the change, ``(dtheta_deg, dx_px, dy_px)``. A change stays
-    when, in any channel, ``|step| > max(n_sigma * SE, min_step)``; otherwise
-    the least significant such change is dropped and the rest are tested
-    again. Under a homography the per-frame rigid fits drift as the target
-    sweeps the field; the two segment models then agree at the change.
+    when, in some channel, ``|step| > min_step``, and the step is
+    significant: ``|step| > n_sigma * SE`` in some channel, or two maps fit
+    the two sides decisively better than one over both (Chow's ``F >
+    f_crit``, :func:`_chow`: the test that holds up when vibration makes the
+    segment models' standard errors large). Otherwise the least significant
+    such change is dropped and the rest are tested again. Under a homography
+    the per-frame rigid fits drift as the target sweeps the field; the two
+    segment models then agree at the change.
 
     Returns:
         ``(kept changes, one line per dropped change)``.
@@ -463,12 +680,15 @@ def confirm_changes(
     ms = torch.as_tensor(list(min_step), dtype=torch.float64)
     fit_model = "auto" if model != "rigid" else "rigid"
     while kept:
-        step, se, models = _step_at_changes(ref, cur, valid, [c.index for c in kept], image_size, fit_model)
-        z = (step.abs() / torch.maximum(n_sigma * se, ms)).amax(1)
+        step, se, models, chow = _step_at_changes(ref, cur, valid, [c.index for c in kept], image_size, fit_model)
+        size = (step.abs() / ms.clamp_min(1e-12)).amax(1)
+        signif = torch.maximum((step.abs() / (n_sigma * se).clamp_min(1e-12)).amax(1), chow / f_crit)
+        z = torch.minimum(size, signif)
         k = int(torch.argmin(z))
         if float(z[k]) > 1.0:
             break
         c = kept.pop(k)
         dropped.append(f"frame {c.frame}: the {models[k]} and {models[k + 1]} models on its two sides agree there "
-                       f"(step {float(step[k, 1]):+.3f}, {float(step[k, 2]):+.3f} px, {float(step[k, 0]):+.4f} deg)")
+                       f"(step {float(step[k, 1]):+.3f}, {float(step[k, 2]):+.3f} px, {float(step[k, 0]):+.4f} deg; "
+                       f"Chow F = {float(chow[k]):.1f})")
     return kept, dropped
