@@ -71,10 +71,14 @@ def _tiles(planes: int, height: int, width: int, tile_elements: int) -> Tuple[in
     return per, rows
 
 
-def _default_tile_elements(device: torch.device) -> int:
-    # CPU: tiles that stay in cache. Accelerators: large tiles (few kernel
-    # launches) that still bound the scratch memory.
-    return 1 << 18 if device.type == "cpu" else 1 << 22
+def _default_tile_elements(device: torch.device, dtype: torch.dtype) -> int:
+    # CPU: tiles of 1 MiB per buffer, which stay in cache (uint8: 2**20 elements, float32: 2**18; larger uint8
+    # tiles also open fewer parallel regions of the intra-op thread pool, whose threads sleep between regions
+    # under OMP_WAIT_POLICY=PASSIVE: 7 ms against 18 ms per 720p RGB frame with 2**18 at 2 threads).
+    # Accelerators: large tiles (few kernel launches) that still bound the scratch memory.
+    if device.type == "cpu":
+        return max(1, (1 << 20) // torch.empty((), dtype=dtype).element_size())
+    return 1 << 22
 
 
 def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elements: Optional[int] = None) -> torch.Tensor:
@@ -87,7 +91,8 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
         tile_elements: the op works on tiles (a block of planes by a band of
             rows) of about this many elements, which bounds the scratch memory
             and keeps it in cache; a tuning knob with no effect on the result.
-            Default: 2**18 on CPU, 2**22 on other devices.
+            Default: 1 MiB per buffer on CPU (2**20 uint8 or 2**18 float32
+            elements), 2**22 elements on other devices.
 
     Returns:
         (B, C, H, W) tensor of the input's dtype and device; a new tensor (the
@@ -108,7 +113,7 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
     check_channels_first(input, "input")
     k = check_odd_kernel_size(kernel_size, "kernel_size")
     if tile_elements is None:
-        tile_elements = _default_tile_elements(input.device)
+        tile_elements = _default_tile_elements(input.device, input.dtype)
     check_number(tile_elements, "tile_elements", minimum=1, integer=True)
     b, c, h, w = input.shape
     if b == 0:
