@@ -25,8 +25,8 @@ import torch
 
 from ._checks import check_choice
 
-__all__ = ["BACKENDS", "cv2", "get_kernel", "map_images", "opencv_unusable_reason", "register_kernel", "register_opencv_rule",
-           "registered", "resolve"]
+__all__ = ["BACKENDS", "cv2", "get_kernel", "map_images", "opencv_unusable_reason", "register_kernel",
+           "register_opencv_rule", "registered", "resolve"]
 
 #: The backend names every dispatched op accepts.
 BACKENDS = ("auto", "torch", "opencv")

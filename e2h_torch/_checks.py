@@ -125,8 +125,10 @@ def check_number(
     minimum: Optional[float] = None,
     strict: bool = False,
     integer: bool = False,
+    maximum: Optional[float] = None,
 ) -> float:
-    """Validate a finite real number (optionally an int, optionally bounded below)."""
+    """Validate a finite real number (optionally an int, optionally bounded below (strictly with ``strict``) and
+    above, inclusive)."""
     if isinstance(value, bool):
         raise TypeError(f"{name} must be a number, got bool")
     if integer:
@@ -141,6 +143,8 @@ def check_number(
             raise ValueError(f"{name} must be > {minimum}, got {value}")
         if not strict and not value >= minimum:
             raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    if maximum is not None and not value <= maximum:
+        raise ValueError(f"{name} must be <= {maximum}, got {value}")
     return value
 
 

@@ -343,14 +343,6 @@ def _trimmed_mean_factor(window: int, trim: int) -> float:
     return float(s.var() * window)
 
 
-def _bounded_int(value: object, name: str, lo: int, hi: int) -> int:
-    """An int in [lo, hi] (TypeError for another type, ValueError outside)."""
-    v = int(check_number(value, name, minimum=lo, integer=True))
-    if v > hi:
-        raise ValueError(f"{name} must be <= {hi}, got {v}")
-    return v
-
-
 class OnlineChangeDetector:
     """Camera change detection on frames as they arrive (a live camera).
 
@@ -428,12 +420,13 @@ class OnlineChangeDetector:
             check_number(warmup, "warmup", minimum=2 * self.window, integer=True))
         self.history = max(10 * self.window, self.warmup) if history is None else int(
             check_number(history, "history", minimum=3 * self.window, integer=True))
-        self.trim = (self.window - 1) // 3 if trim is None else _bounded_int(trim, "trim", 0, (self.window - 1) // 2)
+        self.trim = (self.window - 1) // 3 if trim is None else int(
+            check_number(trim, "trim", minimum=0, maximum=(self.window - 1) // 2, integer=True))
         self.floor = float(check_number(floor, "floor", minimum=0.0))
         self.refresh = int(check_number(refresh, "refresh", minimum=1, integer=True))
         self.pool = int(check_number(pool, "pool", minimum=16, integer=True))
         self.guard = int(check_number(guard, "guard", minimum=0, integer=True))
-        self.extend = _bounded_int(extend, "extend", 0, self.window)
+        self.extend = int(check_number(extend, "extend", minimum=0, maximum=self.window, integer=True))
         self._lengths = self.window + np.arange(self.extend + 1)  # right-part lengths tested
         if scale is not None and noise is None:
             raise ValueError("scale needs noise as well (see noise_scales)")

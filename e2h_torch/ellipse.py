@@ -366,9 +366,7 @@ def fit_ellipse(
     w_in, usable = _check_points(points, weights, mask)
     check_number(refine_iters, "refine_iters", minimum=0, integer=True)
     check_number(min_points, "min_points", minimum=5, integer=True)
-    check_number(min_axis_ratio, "min_axis_ratio", minimum=0.0, strict=True)
-    if min_axis_ratio > 1:
-        raise ValueError(f"min_axis_ratio must be <= 1, got {min_axis_ratio}")
+    check_number(min_axis_ratio, "min_axis_ratio", minimum=0.0, strict=True, maximum=1)
     check_number(max_rms_px, "max_rms_px", minimum=0.0, strict=True)
     if robust_px is not None:
         check_number(robust_px, "robust_px", minimum=0.0, strict=True)

@@ -217,14 +217,10 @@ class FiducialDetector(nn.Module):
         check_choice(refine_on, "refine_on", ("luma", "colour"))
         check_number(fine_radius_margin, "fine_radius_margin", minimum=0.0, strict=True)
         check_choice(shape, "shape", SHAPES)
-        check_number(min_axis_ratio, "min_axis_ratio", minimum=0.0, strict=True)
-        if min_axis_ratio > 1:
-            raise ValueError(f"min_axis_ratio must be <= 1, got {min_axis_ratio}")
+        check_number(min_axis_ratio, "min_axis_ratio", minimum=0.0, strict=True, maximum=1)
         check_number(max_fit_rms_px, "max_fit_rms_px", minimum=0.0, strict=True)
         check_number(max_centre_se_px, "max_centre_se_px", minimum=0.0, strict=True)
-        check_number(min_arc, "min_arc", minimum=0.0)
-        if min_arc > 1:
-            raise ValueError(f"min_arc must be <= 1, got {min_arc}")
+        check_number(min_arc, "min_arc", minimum=0.0, maximum=1)
         check_number(sigma, "sigma", minimum=0.0)
         check_thresholds(low_threshold, high_threshold)
         check_thresholds(luma_low_threshold, luma_high_threshold, "luma_low_threshold", "luma_high_threshold")
@@ -282,8 +278,7 @@ class FiducialDetector(nn.Module):
             # on CPU, coarse sub-batches whose intermediates stay in cache (each frame's proposals are
             # independent of the others in its batch: the same values, tested)
             parts = [self._coarse(frames[i : i + CPU_CHUNK], fdt, radii) for i in range(0, t, CPU_CHUNK)]
-            filtered = None if parts[0].filtered is None else torch.cat([p.filtered for p in parts])
-            coarse = _Coarse(*(torch.cat(v) for v in zip(*(p[:4] for p in parts))), filtered)
+            coarse = _Coarse(*(None if v[0] is None else torch.cat(v) for v in zip(*parts)))
         else:
             coarse = self._coarse(frames, fdt, radii)
         return self._fine(frames, coarse, fdt)

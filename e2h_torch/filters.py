@@ -72,13 +72,11 @@ def _tiles(planes: int, height: int, width: int, tile_elements: int) -> Tuple[in
 
 
 def _default_tile_elements(device: torch.device, dtype: torch.dtype) -> int:
-    # CPU: tiles of 1 MiB per buffer, which stay in cache (uint8: 2**20 elements, float32: 2**18; larger uint8
+    # CPU: tiles of 1 MiB per buffer, which stay in cache (uint8: 2**20 elements, float32: 2**18); larger uint8
     # tiles also open fewer parallel regions of the intra-op thread pool, whose threads sleep between regions
-    # under OMP_WAIT_POLICY=PASSIVE: 7 ms against 18 ms per 720p RGB frame with 2**18 at 2 threads).
+    # under OMP_WAIT_POLICY=PASSIVE (`e2h-torch bench --stages median` times the default).
     # Accelerators: large tiles (few kernel launches) that still bound the scratch memory.
-    if device.type == "cpu":
-        return max(1, (1 << 20) // torch.empty((), dtype=dtype).element_size())
-    return 1 << 22
+    return max(1, (1 << 20) // dtype.itemsize) if device.type == "cpu" else 1 << 22
 
 
 def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elements: Optional[int] = None) -> torch.Tensor:
@@ -344,8 +342,8 @@ def area_downsample(input: torch.Tensor, factor: int, *, backend: str = "auto") 
             the ``f`` times smaller result; any device), ``"opencv"``
             (OpenCV's kernels plane by plane, the planes in parallel: CPU
             uint8 input with ``factor`` 2 or odd, which gives the same values,
-            tested) or ``"auto"`` (``"opencv"`` where it applies: 2-3x faster
-            than the torch sums on 720p frames with one thread).
+            tested) or ``"auto"`` (``"opencv"`` where it applies: faster than
+            the torch sums on CPU).
 
     Returns:
         (B, C, H // factor, W // factor), the input's dtype. uint8 stays uint8:
@@ -418,8 +416,8 @@ def _area_opencv(x: torch.Tensor, f: int) -> torch.Tensor:
     15, whose sums fit in uint16): the block sums by row slices added in
     uint16, a transpose, the same again, and ``cv2.convertScaleAbs`` by
     ``1 / f^2`` (rounding to nearest: no mean of an odd block is a tie, as
-    ``sum / f^2`` is at least ``1 / (2 f^2)`` from a half), several times
-    faster than ``cv2.resize``'s generic area loop; larger odd ``f``:
+    ``sum / f^2`` is at least ``1 / (2 f^2)`` from a half), faster than
+    ``cv2.resize``'s generic area loop; larger odd ``f``:
     ``cv2.resize``, which rounds ``sum * (1 / f^2)`` to nearest as well. Each
     equals the rounded-half-up mean of the torch path (tested); even
     ``f > 2`` has ties, rounded differently, and takes the torch path.
