@@ -132,15 +132,48 @@ def _pool(workers: int) -> ThreadPoolExecutor:
         return _POOL
 
 
+class _OpenCVSingleThreaded:
+    """While entered (by any number of threads at once), OpenCV's own thread pool is off
+    (``cv2.setNumThreads(1)``); the user's setting comes back when the last one leaves.
+
+    :func:`map_images` runs one image per worker: OpenCV parallelising each
+    call as well would put ``threads x cv2.getNumThreads()`` threads on the
+    cores (15 % slower Canny at 2 threads, measured). Only an imported ``cv2``
+    is touched.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._depth = 0
+        self._saved = 0
+
+    def __enter__(self) -> None:
+        with self._lock:
+            if self._depth == 0 and _cv2 is not None:
+                self._saved = _cv2.getNumThreads()
+                _cv2.setNumThreads(1)
+            self._depth += 1
+
+    def __exit__(self, *exc: object) -> None:
+        with self._lock:
+            self._depth -= 1
+            if self._depth == 0 and _cv2 is not None and _cv2.getNumThreads() == 1:
+                _cv2.setNumThreads(self._saved)
+
+
+_CV2_SINGLE = _OpenCVSingleThreaded()
+
+
 def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None) -> None:
     """Call ``fn(i)`` for ``i in range(n)``: the images of a batch on up to ``threads`` threads.
 
     For per-image kernels that release the GIL (OpenCV's): each image runs on
-    one thread, so a batch keeps every core busy without nested thread pools.
-    ``threads`` defaults to ``torch.get_num_threads()`` (the user's
-    ``OMP_NUM_THREADS`` / ``torch.set_num_threads``); with one thread, one
-    image, or when called from a worker of this pool, the calls run in the
-    calling thread, in order. An exception of ``fn`` is raised here after
+    one thread, so a batch keeps every core busy without nested thread pools
+    (OpenCV's own pool is off while the workers run). ``threads`` defaults to
+    ``torch.get_num_threads()`` (the user's ``OMP_NUM_THREADS`` /
+    ``torch.set_num_threads``); with one thread, one image, or when called
+    from a worker of this pool, the calls run in the calling thread, in order
+    (OpenCV keeps its threads). An exception of ``fn`` is raised here after
     every started call has finished.
     """
     workers = min(n, torch.get_num_threads() if threads is None else threads)
@@ -148,8 +181,10 @@ def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None)
         for i in range(n):
             fn(i)
         return
-    futures = [_pool(workers).submit(fn, i) for i in range(n)]
-    errors = [f.exception() for f in futures]  # waits for all
+    cv2()  # imported, so that its pool is off from the first image
+    with _CV2_SINGLE:
+        futures = [_pool(workers).submit(fn, i) for i in range(n)]
+        errors = [f.exception() for f in futures]  # waits for all
     for e in errors:
         if e is not None:
             raise e

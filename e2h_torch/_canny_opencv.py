@@ -140,22 +140,41 @@ def _canny_u8(g: np.ndarray, low_c: float, high_c: float, mag: np.ndarray,
     return dx, dy
 
 
+def nonzero_flat(mask: np.ndarray) -> np.ndarray:
+    """The row-major flat indices (int64) of the nonzero pixels of a C-contiguous (H, W) uint8 ``mask``.
+
+    Word by word: the 8-byte words of the mask that are not zero (one
+    vectorised comparison of a uint64 view), then the bytes of those words.
+    Edge masks are sparse, so this reads most of the mask 8 bytes at a time:
+    0.7x the time of ``cv2.findNonZero`` on 720p Canny edges of 1 % of the
+    pixels, 0.5x at 28 %, and ``np.flatnonzero`` of a uint8 mask takes about
+    10 times as long. Masks whose size is not a multiple of 8 go through
+    ``cv2.findNonZero``.
+    """
+    flat = mask.reshape(-1)
+    if flat.size % 8:
+        xy = _backends.cv2().findNonZero(mask)  # x, y of each pixel, (N, 1, 2); None for none
+        if xy is None:
+            return np.zeros(0, np.int64)
+        xy = xy.reshape(-1, 2).astype(np.int64)
+        return xy[:, 1] * mask.shape[1] + xy[:, 0]
+    words = np.flatnonzero(flat.view(np.uint64) != 0)
+    inside = np.flatnonzero(flat.reshape(-1, 8).take(words, axis=0).view(bool))  # bytes 0 / nonzero as bool
+    return words[inside >> 3] * 8 + (inside & 7)
+
+
 def _edges_and_values(edges: np.ndarray, out: np.ndarray, sx: np.ndarray, sy: np.ndarray,
                       scale: np.float32) -> None:
-    """``cv2.Canny``'s (H, W) ``edges`` (0 / 255) made 0 / 1 in place, and ``out[edges] = scale * sqrt(sx^2 +
-    sy^2)`` at the edge pixels (``out`` zero elsewhere), in float32.
-
-    The pixels come from ``cv2.findNonZero``: ``np.flatnonzero`` of a uint8
-    mask takes about 10 times as long.
+    """``cv2.Canny``'s (H, W) ``edges`` (0 / 255) made 0 / 1 in place, and ``out = scale * sqrt(sx^2 + sy^2)``
+    at the edge pixels, 0 elsewhere, in float32 (``out`` is overwritten: zeroed here, after ``cv2.Canny``, so
+    that it is in cache for the values).
     """
     cv2 = _backends.cv2()
-    xy = cv2.findNonZero(edges)  # x, y of each pixel, (N, 1, 2) or (N, 2); None for none
+    idx = nonzero_flat(edges)
     cv2.bitwise_and(edges, 1, dst=edges)
-    if xy is None:
+    out.fill(0.0)
+    if idx.size == 0:
         return
-    xy = xy.reshape(-1, 2)
-    idx = xy[:, 1] * edges.shape[1]
-    idx += xy[:, 0]
     a = sx.reshape(-1).take(idx).astype(np.float32)
     b = sy.reshape(-1).take(idx).astype(np.float32)
     a *= a
@@ -183,8 +202,8 @@ def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: fl
     g = grey.reshape(b, h, w).contiguous().numpy()
     if not hysteresis:
         high = low  # every candidate is strong: the edges are the candidates
-    # zeroed image by image in the workers (in parallel, while in cache): torch.zeros of the batch first
-    # costs most of a cv2.Canny call per frame (fresh pages faulted and cleared on one thread)
+    # zeroed image by image in the workers (in parallel, while in cache, see _edges_and_values): torch.zeros of
+    # the batch first costs most of a cv2.Canny call per frame (fresh pages faulted and cleared on one thread)
     magnitude = torch.empty((b, 1, h, w), dtype=torch.float32)
     edges = torch.empty((b, 1, h, w), dtype=torch.bool)
     mag_np, edges_np = magnitude.numpy()[:, 0], edges.numpy()[:, 0].view(np.uint8)
@@ -197,7 +216,6 @@ def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: fl
             gx_np, gy_np = gx.numpy()[:, 0], gy.numpy()[:, 0]
 
         def exact(i: int) -> None:
-            mag_np[i].fill(0.0)
             dx, dy = _canny_u8(g[i], low / _U8_SCALE, high / _U8_SCALE, mag_np[i], edges_np[i])
             if gx is not None:  # NumPy: one thread per image, no nested thread pool
                 np.multiply(dx, np.float32(_U8_SCALE), out=gx_np[i], dtype=np.float32)
@@ -217,7 +235,6 @@ def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: fl
         ax = np.empty((h, w), np.float32) if sx is None else sx[i]
         ay = np.empty((h, w), np.float32) if sy is None else sy[i]
         e = sobel_canny(g[i], taps, scale, q, 8.0 * low * q, 8.0 * high * q, ax, ay, edges_np[i])
-        mag_np[i].fill(0.0)
         _edges_and_values(e, mag_np[i], ax, ay, np.float32(0.125))
 
     _backends.map_images(smoothed, b)

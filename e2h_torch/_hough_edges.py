@@ -1,10 +1,11 @@
 """Circle Hough on images: the grey image, its sparse edge points, and the transform at one resolution (private).
 
-The edge points (stage 1 of the transform) come from OpenCV's dense kernels
-where they apply, else from the torch ops: on the active tiles of a mostly
-flat image (``_flat_tiles``, with ``skip_flat``) or on the whole image
-(``_edges_opencv.dense_edge_points``), computed on sub-batches of at most :data:`EDGE_CHUNK_PIXELS` pixels:
-only the sparse points are kept.
+The edge points (stage 1 of the transform) come from OpenCV's kernels where
+they apply, else from the torch ops (``_edges_opencv.dense_edge_points``); with
+``skip_flat``, only where a mostly flat image is not flat (the torch ops on its
+active tiles, OpenCV's in the window of its active rows and columns). They are
+computed on sub-batches of at most :data:`EDGE_CHUNK_PIXELS` pixels: only the
+sparse points are kept.
 """
 from __future__ import annotations
 
@@ -12,9 +13,7 @@ from typing import List
 
 import torch
 
-from ._checks import check_finite
 from ._edges_opencv import dense_edge_points
-from ._flat_tiles import tiled_edge_points
 from ._hough_search import HoughParams, HoughResult, search
 from ._hough_vote import EdgePoints, unit_edge_strength
 from .colour import rgb_to_grey
@@ -59,15 +58,8 @@ def detect(image: torch.Tensor, params: HoughParams) -> HoughResult:
 
 
 def _edge_points(part: torch.Tensor, params: HoughParams, unit: float) -> EdgePoints:
-    subpixel = not params.coarse
-    low, high, sigma = params.low_threshold, params.high_threshold, params.sigma
-    if params.skip_flat and not params.relative and params.backend == "torch":
-        # (OpenCV's dense kernels, images in parallel, are faster than the torch kernel on the active tiles)
-        check_finite(part, "input")  # the dense path checks inside its kernels
-        pts = tiled_edge_points(part, low, high, sigma, unit, subpixel=subpixel)
-        if pts is not None:
-            return pts
-    return dense_edge_points(part, low, high, sigma, params.relative, unit, params.backend, subpixel)
+    return dense_edge_points(part, params.low_threshold, params.high_threshold, params.sigma, params.relative, unit,
+                             params.backend, not params.coarse, skip_flat=params.skip_flat)
 
 
 def merge_points(parts: List[EdgePoints], h: int, w: int, sizes: List[int]) -> EdgePoints:

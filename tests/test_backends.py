@@ -109,3 +109,52 @@ def _child_map(q):
     out = []
     _backends.map_images(out.append, 6, threads=2)
     q.put(sorted(out))
+
+
+def test_map_images_turns_opencv_threads_off_in_its_workers_and_back():
+    cv2 = _backends.cv2()
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(2)
+        seen = []
+        _backends.map_images(lambda i: seen.append(cv2.getNumThreads()), 4, threads=2)
+        assert seen == [1, 1, 1, 1] and cv2.getNumThreads() == 2  # the user's setting comes back
+        inner = []
+
+        def nested(i):  # a map inside a worker runs in that worker; OpenCV stays single-threaded
+            _backends.map_images(lambda j: inner.append(cv2.getNumThreads()), 2)
+
+        _backends.map_images(nested, 3, threads=2)
+        assert inner == [1] * 6 and cv2.getNumThreads() == 2
+        with pytest.raises(ValueError, match="boom"):
+            _backends.map_images(lambda i: (_ for _ in ()).throw(ValueError("boom")), 3, threads=2)
+        assert cv2.getNumThreads() == 2  # restored after an error too
+        one = []
+        _backends.map_images(lambda i: one.append(cv2.getNumThreads()), 3, threads=1)
+        assert one == [2, 2, 2]  # in the calling thread: OpenCV keeps its threads
+    finally:
+        cv2.setNumThreads(before)
+
+
+def test_map_images_from_concurrent_callers_restores_opencv_threads():
+    import threading
+
+    cv2 = _backends.cv2()
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(2)
+        barrier = threading.Barrier(3)
+
+        def caller():
+            barrier.wait()
+            for _ in range(20):
+                _backends.map_images(lambda i: None, 4, threads=2)
+
+        callers = [threading.Thread(target=caller) for _ in range(3)]
+        for c in callers:
+            c.start()
+        for c in callers:
+            c.join(60)
+        assert cv2.getNumThreads() == 2
+    finally:
+        cv2.setNumThreads(before)

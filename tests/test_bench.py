@@ -5,6 +5,7 @@ import json
 import os
 
 import cv2
+import numpy as np
 import pytest
 import torch
 
@@ -177,3 +178,18 @@ def test_fair_loops_alternate_the_case_order_and_interleaved_rounds_mix_it():
     assert log[:2] == [0, 1] and sorted(log[2:]) == [0] * 4 + [1] * 4
     rounds = [log[i:i + 2] for i in range(2, 10, 2)]
     assert all(sorted(r) == [0, 1] for r in rounds) and [0, 1] in rounds and [1, 0] in rounds
+
+
+def test_peer_colour_masks_are_the_hsv_thresholds():
+    """The peers' cv2.inRange masks: red H <= 10 or H >= 170, blue 100 <= H <= 130, both with S >= 90, V >= 40."""
+    from e2h_torch.peers import hsv_masks
+
+    rng = np.random.default_rng(5)
+    bgr = rng.integers(0, 256, (64, 96, 3), dtype=np.uint8)
+    hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+    h, s, v = (hsv[..., i].astype(int) for i in range(3))
+    sat = (s >= 90) & (v >= 40)
+    red, blue = hsv_masks(bgr)
+    np.testing.assert_array_equal(red, np.where(((h <= 10) | (h >= 170)) & sat, 255, 0))
+    np.testing.assert_array_equal(blue, np.where((h >= 100) & (h <= 130) & sat, 255, 0))
+    assert red.any() and blue.any() and not (red & blue).any()

@@ -185,3 +185,20 @@ def test_torch_compile_traces_the_torch_kernel():
     torch._dynamo.reset()
     for a, b in zip(compiled, canny(x, LOW, HIGH, 1.0, backend="torch")):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("shape,density", [((720, 1280), 0.012), ((37, 53), 0.3), ((8, 8), 1.0), ((16, 24), 0.0),
+                                           ((5, 3), 0.5), ((1, 1), 1.0)])
+def test_nonzero_flat_is_findnonzero_in_row_major_order(shape, density):
+    from e2h_torch._canny_opencv import nonzero_flat
+
+    rng = np.random.default_rng(7)
+    mask = np.where(rng.random(shape) < density, 255, 0).astype(np.uint8)
+    xy = cv2.findNonZero(mask)
+    expected = np.zeros(0, np.int64) if xy is None else xy.reshape(-1, 2) @ np.array([1, shape[1]])
+    got = nonzero_flat(mask)
+    assert got.dtype == np.int64
+    np.testing.assert_array_equal(got, expected)
+    before = mask.copy()
+    nonzero_flat(mask)
+    np.testing.assert_array_equal(mask, before)  # the mask is not modified

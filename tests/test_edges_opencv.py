@@ -248,3 +248,61 @@ def test_benchmark_frames_edge_masks_agree():
     n_diff = ref.flat.numel() + got.flat.numel() - 2 * common.numel()
     print(f"\n{n_diff} of {ref.flat.numel()} edge pixels differ")
     assert ref.flat.numel() > 5000 and n_diff <= 0.002 * ref.flat.numel()
+
+
+def flat_maps():
+    """(4, 1, 120, 170) float32 evidence-like maps: flat 0 with faint noise (its range under the thresholds'),
+    blurred disks (one cut by the border, one in a corner), one blank map and one textured everywhere."""
+    g = torch.Generator().manual_seed(11)
+    h, w = 120, 170
+    maps = torch.zeros(4, h, w, dtype=torch.float64)
+    maps[0] = 0.8 * disk_coverage(h, w, 60.3, 50.7, 12.4) + 0.6 * disk_coverage(h, w, 165.0, 20.0, 9.0)
+    maps[1] = 0.7 * disk_coverage(h, w, 4.0, 115.0, 10.0)
+    maps[3] = 0.5 + 0.3 * smooth_texture(h, w, scale=5.0, generator=g)[0]
+    maps[:3] += 0.004 * torch.rand(3, h, w, generator=g, dtype=torch.float64)
+    return maps[:, None].float()
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1.0, 2.0])
+@pytest.mark.parametrize("subpixel", [False, True])
+def test_skip_flat_gives_the_dense_points_bit_for_bit(sigma, subpixel):
+    from e2h_torch._edges_opencv import active_window, dense_edge_points
+
+    x = flat_maps()
+    low, high = 0.02, 0.05
+    dense = dense_edge_points(x, low, high, sigma, False, 1.0, "opencv", subpixel)
+    skipped = dense_edge_points(x, low, high, sigma, False, 1.0, "opencv", subpixel, skip_flat=True)
+    assert dense.flat.numel() > 100
+    for name, a, b in zip(dense._fields, dense, skipped):
+        assert torch.equal(a, b), name
+    # the windows: none for the blank map, the whole map where it is textured, a box around the disks else
+    halo = (len(_gaussian_taps(sigma)) // 2 if sigma > 0 else 0) + 2
+    spread = math.sqrt(2.0) * low
+    windows = [active_window(m[0].numpy(), spread, halo) for m in x]
+    assert windows[2] is None and windows[3] == (0, 120, 0, 170)
+    y0, y1, x0, x1 = windows[1]
+    assert y1 == 120 and x0 == 0 and (y1 - y0) * (x1 - x0) < 0.1 * 120 * 170
+    skipped_torch = dense_edge_points(x, low, high, sigma, False, 1.0, "torch", subpixel, skip_flat=True)
+    assert torch.equal(skipped_torch.flat, dense_edge_points(x, low, high, sigma, False, 1.0, "torch", subpixel).flat)
+
+
+@pytest.mark.parametrize("w", [203, 426])
+def test_skip_flat_is_exact_wherever_the_disks_lie(w):
+    """Disks at random places (the windows start and end at every column phase): the dense points bit for bit."""
+    from e2h_torch._edges_opencv import dense_edge_points
+
+    g = torch.Generator().manual_seed(w)
+    h = 97
+    maps = torch.zeros(12, 1, h, w, dtype=torch.float64)
+    for i in range(12):
+        for _ in range(1 + i % 3):
+            cx, cy = float(torch.rand(1, generator=g)) * w, float(torch.rand(1, generator=g)) * h
+            maps[i, 0] += 0.7 * disk_coverage(h, w, cx, cy, 5.0 + 10.0 * float(torch.rand(1, generator=g)))
+    maps += 0.003 * torch.rand(maps.shape, generator=g, dtype=torch.float64)
+    x = maps.float()
+    for sigma in (0.0, 1.0, 1.5):
+        dense = dense_edge_points(x, 0.02, 0.05, sigma, False, 1.0, "opencv", True)
+        skipped = dense_edge_points(x, 0.02, 0.05, sigma, False, 1.0, "opencv", True, skip_flat=True)
+        assert dense.flat.numel() > 200
+        for name, a, b in zip(dense._fields, dense, skipped):
+            assert torch.equal(a, b), (sigma, name)
