@@ -21,11 +21,12 @@ import types
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Dict, Optional, Tuple
 
+import numpy as np
 import torch
 
 from ._checks import check_choice
 
-__all__ = ["BACKENDS", "cv2", "get_kernel", "map_images", "opencv_unusable_reason", "register_kernel",
+__all__ = ["BACKENDS", "cv2", "empty_cpu", "get_kernel", "map_images", "opencv_unusable_reason", "register_kernel",
            "register_opencv_rule", "registered", "resolve"]
 
 #: The backend names every dispatched op accepts.
@@ -112,6 +113,20 @@ def cv2() -> types.ModuleType:
     return _cv2
 
 
+def empty_cpu(shape: Tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised CPU tensor whose memory NumPy allocates, for the large outputs of OpenCV kernels.
+
+    NumPy asks Linux for transparent huge pages for arrays of 4 MB or more
+    (``madvise(MADV_HUGEPAGE)``): the first touch of a fresh batch-sized
+    output then faults 2 MB pages instead of 4 kB ones. With 4 kB pages the
+    faults of two workers writing a 118 MB output (32 frames of 720p float32)
+    contend in the kernel and cost more than the computation (measured: 2.5
+    ms of system time per frame). The tensor shares the array's memory (its
+    storage cannot be resized); elsewhere it is an ordinary tensor.
+    """
+    return torch.from_numpy(np.empty(shape, dtype=torch.empty(0, dtype=dtype).numpy().dtype))
+
+
 # --------------------------------------------------------------------------- image-level parallelism
 
 #: The pool of :func:`map_images` and its size; rebuilt for another thread count and in a forked child.
@@ -173,8 +188,10 @@ def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None)
     ``torch.get_num_threads()`` (the user's ``OMP_NUM_THREADS`` /
     ``torch.set_num_threads``); with one thread, one image, or when called
     from a worker of this pool, the calls run in the calling thread, in order
-    (OpenCV keeps its threads). An exception of ``fn`` is raised here after
-    every started call has finished.
+    (OpenCV keeps its threads). Worker ``k`` takes images ``k, k + threads,
+    ...`` (one hand-off per worker: small images cost less in hand-offs than
+    in work). An exception of ``fn`` is raised here after every worker has
+    stopped; a worker stops at its first exception.
     """
     workers = min(n, torch.get_num_threads() if threads is None else threads)
     if workers <= 1 or threading.current_thread().name.startswith("e2h-images"):
@@ -182,8 +199,13 @@ def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None)
             fn(i)
         return
     cv2()  # imported, so that its pool is off from the first image
+
+    def run(first: int) -> None:  # images first, first + workers, ...: one hand-off per worker, not per image
+        for i in range(first, n, workers):
+            fn(i)
+
     with _CV2_SINGLE:
-        futures = [_pool(workers).submit(fn, i) for i in range(n)]
+        futures = [_pool(workers).submit(run, k) for k in range(workers)]
         errors = [f.exception() for f in futures]  # waits for all
     for e in errors:
         if e is not None:

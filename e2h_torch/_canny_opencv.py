@@ -204,15 +204,15 @@ def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: fl
         high = low  # every candidate is strong: the edges are the candidates
     # zeroed image by image in the workers (in parallel, while in cache, see _edges_and_values): torch.zeros of
     # the batch first costs most of a cv2.Canny call per frame (fresh pages faulted and cleared on one thread)
-    magnitude = torch.empty((b, 1, h, w), dtype=torch.float32)
-    edges = torch.empty((b, 1, h, w), dtype=torch.bool)
+    magnitude = _backends.empty_cpu((b, 1, h, w), torch.float32)
+    edges = _backends.empty_cpu((b, 1, h, w), torch.bool)
     mag_np, edges_np = magnitude.numpy()[:, 0], edges.numpy()[:, 0].view(np.uint8)
     gx = gy = None
     if grey.dtype == torch.uint8 and sigma == 0:
         # exact integer Sobel sums of 0..255: thresholds low * 8 * 255, derivatives sum / (8 * 255)
         if gradients:
-            gx = torch.empty((b, 1, h, w), dtype=torch.float32)
-            gy = torch.empty((b, 1, h, w), dtype=torch.float32)
+            gx = _backends.empty_cpu((b, 1, h, w), torch.float32)
+            gy = _backends.empty_cpu((b, 1, h, w), torch.float32)
             gx_np, gy_np = gx.numpy()[:, 0], gy.numpy()[:, 0]
 
         def exact(i: int) -> None:
