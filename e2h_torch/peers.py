@@ -1,6 +1,6 @@
 """What a practitioner writes with OpenCV: the peer pipelines of the benchmark and accuracy tools.
 
-- :func:`cv2_hough`: ``medianBlur(5)``, HSV masks (red: H <= 10 or H >= 170;
+- :func:`cv2_hough`: ``medianBlur(5)``, HSV masks by ``cv2.inRange`` (red: H <= 10 or H >= 170;
   blue: 100 <= H <= 130; S >= 90, V >= 40), ``GaussianBlur`` of the mask,
   ``HoughCircles(HOUGH_GRADIENT, dp=1, minDist=2 r_max, param1=100,
   param2=12, radius range)``, the strongest circle per colour;
