@@ -120,9 +120,9 @@ def empty_cpu(shape: Tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
     (``madvise(MADV_HUGEPAGE)``): the first touch of a fresh batch-sized
     output then faults 2 MB pages instead of 4 kB ones. With 4 kB pages the
     faults of two workers writing a 118 MB output (32 frames of 720p float32)
-    contend in the kernel and cost more than the computation (measured: 2.5
-    ms of system time per frame). The tensor shares the array's memory (its
-    storage cannot be resized); elsewhere it is an ordinary tensor.
+    contend in the kernel and can cost more than the computation. The tensor
+    shares the array's memory (its storage cannot be resized); elsewhere it
+    is an ordinary tensor.
     """
     return torch.from_numpy(np.empty(shape, dtype=torch.empty(0, dtype=dtype).numpy().dtype))
 
@@ -153,8 +153,7 @@ class _OpenCVSingleThreaded:
 
     :func:`map_images` runs one image per worker: OpenCV parallelising each
     call as well would put ``threads x cv2.getNumThreads()`` threads on the
-    cores (15 % slower Canny at 2 threads, measured). Only an imported ``cv2``
-    is touched.
+    cores, which slows both. Only an imported ``cv2`` is touched.
     """
 
     def __init__(self) -> None:

@@ -145,10 +145,9 @@ def nonzero_flat(mask: np.ndarray) -> np.ndarray:
 
     Word by word: the 8-byte words of the mask that are not zero (one
     vectorised comparison of a uint64 view), then the bytes of those words.
-    Edge masks are sparse, so this reads most of the mask 8 bytes at a time:
-    0.7x the time of ``cv2.findNonZero`` on 720p Canny edges of 1 % of the
-    pixels, 0.5x at 28 %, and ``np.flatnonzero`` of a uint8 mask takes about
-    10 times as long. Masks whose size is not a multiple of 8 go through
+    Edge masks are sparse, so this reads most of the mask 8 bytes at a time,
+    faster than ``cv2.findNonZero`` and much faster than ``np.flatnonzero``
+    of the uint8 mask. Masks whose size is not a multiple of 8 go through
     ``cv2.findNonZero``.
     """
     flat = mask.reshape(-1)
