@@ -15,11 +15,12 @@ OpenCV is imported on the first OpenCV kernel call (:func:`cv2`), so that
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import types
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Dict, Optional, Tuple
+from typing import Callable, Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -147,35 +148,47 @@ def _pool(workers: int) -> ThreadPoolExecutor:
         return _POOL
 
 
-class _OpenCVSingleThreaded:
-    """While entered (by any number of threads at once), OpenCV's own thread pool is off
-    (``cv2.setNumThreads(1)``); the user's setting comes back when the last one leaves.
+class _OpenCVThreadCap:
+    """Caps OpenCV's own thread pool while entered (by any number of threads at once, each with its cap): to
+    the smallest cap entered, or the user's setting if that is smaller; the user's setting comes back when the
+    last one leaves.
 
-    :func:`map_images` runs one image per worker: OpenCV parallelising each
-    call as well would put ``threads x cv2.getNumThreads()`` threads on the
-    cores, which slows both. Only an imported ``cv2`` is touched.
+    :func:`map_images` runs one image per worker with a cap of 1: OpenCV
+    parallelising each call as well would put ``threads x
+    cv2.getNumThreads()`` threads on the cores, which slows both. In the
+    calling thread the cap is ``torch.get_num_threads()``: OpenCV's default
+    (every core) ignores ``OMP_NUM_THREADS`` and ``torch.set_num_threads``.
+    Only an imported ``cv2`` is touched.
     """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._depth = 0
+        self._caps: List[int] = []
         self._saved = 0
 
-    def __enter__(self) -> None:
+    def _apply(self) -> None:
+        assert _cv2 is not None
+        _cv2.setNumThreads(min([self._saved] + self._caps) if self._caps else self._saved)
+
+    @contextlib.contextmanager
+    def __call__(self, cap: int) -> Iterator[None]:
+        if _cv2 is None:
+            yield
+            return
         with self._lock:
-            if self._depth == 0 and _cv2 is not None:
+            if not self._caps:
                 self._saved = _cv2.getNumThreads()
-                _cv2.setNumThreads(1)
-            self._depth += 1
+            self._caps.append(max(1, cap))
+            self._apply()
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._caps.remove(max(1, cap))
+                self._apply()
 
-    def __exit__(self, *exc: object) -> None:
-        with self._lock:
-            self._depth -= 1
-            if self._depth == 0 and _cv2 is not None and _cv2.getNumThreads() == 1:
-                _cv2.setNumThreads(self._saved)
 
-
-_CV2_SINGLE = _OpenCVSingleThreaded()
+_CV2_CAP = _OpenCVThreadCap()
 
 
 def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None) -> None:
@@ -186,24 +199,30 @@ def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None)
     (OpenCV's own pool is off while the workers run). ``threads`` defaults to
     ``torch.get_num_threads()`` (the user's ``OMP_NUM_THREADS`` /
     ``torch.set_num_threads``); with one thread, one image, or when called
-    from a worker of this pool, the calls run in the calling thread, in order
-    (OpenCV keeps its threads). Worker ``k`` takes images ``k, k + threads,
+    from a worker of this pool, the calls run in the calling thread, in order,
+    with OpenCV's pool capped at ``threads``. Worker ``k`` takes images ``k, k + threads,
     ...`` (one hand-off per worker: small images cost less in hand-offs than
     in work). An exception of ``fn`` is raised here after every worker has
     stopped; a worker stops at its first exception.
     """
-    workers = min(n, torch.get_num_threads() if threads is None else threads)
-    if workers <= 1 or threading.current_thread().name.startswith("e2h-images"):
+    allowed = torch.get_num_threads() if threads is None else threads
+    workers = min(n, allowed)
+    cv2()  # imported, so that its pool is capped from the first image
+    if threading.current_thread().name.startswith("e2h-images"):  # inside a worker: capped at 1 already
         for i in range(n):
             fn(i)
         return
-    cv2()  # imported, so that its pool is off from the first image
+    if workers <= 1:
+        with _CV2_CAP(allowed):
+            for i in range(n):
+                fn(i)
+        return
 
     def run(first: int) -> None:  # images first, first + workers, ...: one hand-off per worker, not per image
         for i in range(first, n, workers):
             fn(i)
 
-    with _CV2_SINGLE:
+    with _CV2_CAP(1):
         futures = [_pool(workers).submit(run, k) for k in range(workers)]
         errors = [f.exception() for f in futures]  # waits for all
     for e in errors:

@@ -111,7 +111,7 @@ def _child_map(q):
     q.put(sorted(out))
 
 
-def test_map_images_turns_opencv_threads_off_in_its_workers_and_back():
+def test_map_images_caps_opencv_threads_and_gives_them_back():
     cv2 = _backends.cv2()
     before = cv2.getNumThreads()
     try:
@@ -131,7 +131,19 @@ def test_map_images_turns_opencv_threads_off_in_its_workers_and_back():
         assert cv2.getNumThreads() == 2  # restored after an error too
         one = []
         _backends.map_images(lambda i: one.append(cv2.getNumThreads()), 3, threads=1)
-        assert one == [2, 2, 2]  # in the calling thread: OpenCV keeps its threads
+        assert one == [1, 1, 1] and cv2.getNumThreads() == 2  # in the calling thread: capped at ``threads``
+        single = []
+        _backends.map_images(lambda i: single.append(cv2.getNumThreads()), 1, threads=2)
+        assert single == [2]  # one image: OpenCV's pool may use the threads torch may
+        torch_threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(1)  # the user's torch setting caps OpenCV's pool (its default ignores it)
+            capped = []
+            _backends.map_images(lambda i: capped.append(cv2.getNumThreads()), 2)
+            assert capped == [1, 1]
+        finally:
+            torch.set_num_threads(torch_threads)
+        assert cv2.getNumThreads() == 2
     finally:
         cv2.setNumThreads(before)
 
