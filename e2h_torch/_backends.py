@@ -158,7 +158,6 @@ class _OpenCVThreadCap:
     cv2.getNumThreads()`` threads on the cores, which slows both. In the
     calling thread the cap is ``torch.get_num_threads()``: OpenCV's default
     (every core) ignores ``OMP_NUM_THREADS`` and ``torch.set_num_threads``.
-    Only an imported ``cv2`` is touched.
     """
 
     def __init__(self) -> None:
@@ -166,26 +165,21 @@ class _OpenCVThreadCap:
         self._caps: List[int] = []
         self._saved = 0
 
-    def _apply(self) -> None:
-        assert _cv2 is not None
-        _cv2.setNumThreads(min([self._saved] + self._caps) if self._caps else self._saved)
-
     @contextlib.contextmanager
     def __call__(self, cap: int) -> Iterator[None]:
-        if _cv2 is None:
-            yield
-            return
+        module = cv2()
+        cap = max(1, cap)
         with self._lock:
             if not self._caps:
-                self._saved = _cv2.getNumThreads()
-            self._caps.append(max(1, cap))
-            self._apply()
+                self._saved = module.getNumThreads()
+            self._caps.append(cap)
+            module.setNumThreads(min(self._saved, *self._caps))
         try:
             yield
         finally:
             with self._lock:
-                self._caps.remove(max(1, cap))
-                self._apply()
+                self._caps.remove(cap)
+                module.setNumThreads(min(self._saved, *self._caps) if self._caps else self._saved)
 
 
 _CV2_CAP = _OpenCVThreadCap()
@@ -200,14 +194,13 @@ def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None)
     ``torch.get_num_threads()`` (the user's ``OMP_NUM_THREADS`` /
     ``torch.set_num_threads``); with one thread, one image, or when called
     from a worker of this pool, the calls run in the calling thread, in order,
-    with OpenCV's pool capped at ``threads``. Worker ``k`` takes images ``k, k + threads,
-    ...`` (one hand-off per worker: small images cost less in hand-offs than
-    in work). An exception of ``fn`` is raised here after every worker has
+    with OpenCV's pool capped at ``threads``. Of ``w`` workers, worker ``k``
+    takes images ``k, k + w, ...`` (one hand-off per worker: small images
+    cost less in hand-offs than in work). An exception of ``fn`` is raised here after every worker has
     stopped; a worker stops at its first exception.
     """
     allowed = torch.get_num_threads() if threads is None else threads
     workers = min(n, allowed)
-    cv2()  # imported, so that its pool is capped from the first image
     if threading.current_thread().name.startswith("e2h-images"):  # inside a worker: capped at 1 already
         for i in range(n):
             fn(i)

@@ -201,8 +201,8 @@ def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: fl
     g = grey.reshape(b, h, w).contiguous().numpy()
     if not hysteresis:
         high = low  # every candidate is strong: the edges are the candidates
-    # zeroed image by image in the workers (in parallel, while in cache, see _edges_and_values): torch.zeros of
-    # the batch first costs most of a cv2.Canny call per frame (fresh pages faulted and cleared on one thread)
+    # zeroed image by image in the workers (in parallel, while in cache, see _edges_and_values), not as a whole
+    # batch on one thread first
     magnitude = _backends.empty_cpu((b, 1, h, w), torch.float32)
     edges = _backends.empty_cpu((b, 1, h, w), torch.bool)
     mag_np, edges_np = magnitude.numpy()[:, 0], edges.numpy()[:, 0].view(np.uint8)

@@ -350,8 +350,8 @@ def canny(
     # same computation as edge_features, without the gx, gy that canny does not return
     magnitude, edges, _, _ = kernel(input, float(low_threshold), float(high_threshold), float(sigma), relative,
                                     hysteresis, False)
-    if kernel is not _canny_opencv.opencv_edge_features:  # the torch kernel keeps the NMS ridge: the magnitude on the edges only
-        magnitude = magnitude * edges
+    if kernel is not _canny_opencv.opencv_edge_features:
+        magnitude = magnitude * edges  # the torch kernel keeps the NMS ridge: the magnitude on the edges only
     return magnitude, edges
 
 

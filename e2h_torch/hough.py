@@ -172,14 +172,14 @@ def hough_circles(
             (accumulator centroid and radial-histogram radius).
         radius_step: vote radius spacing, <= 0.5 px (see ``downsample``).
         candidate_fraction: see :func:`hough_circles_from_gradients`.
-        skip_flat: compute the edges only on the 16 x 16 tiles whose
-            neighbourhood's range of values can give a gradient above
-            ``low_threshold`` (and their neighbours): the same result, several
-            times faster on mostly flat images such as colour-evidence maps;
-            images where most tiles are busy take the dense path. For the
-            torch kernel (where OpenCV's kernels apply, they run dense: image
-            by image in parallel, faster still). Absolute thresholds only
-            (ignored with ``relative=True``); one more host synchronisation.
+        skip_flat: compute the edges only where the image's range of values
+            can give a gradient above ``low_threshold``: the torch kernel on
+            the 16 x 16 tiles that can (and their neighbours; images where
+            most tiles are busy take the dense path; one more host
+            synchronisation), OpenCV's kernels in each image's window of such
+            rows and columns. The same result, faster on mostly flat images
+            such as colour-evidence maps. Absolute thresholds only (ignored
+            with ``relative=True``).
         downsample: coarse-to-fine when > 1: the transform runs on the image
             area-averaged by this factor (radii, ``min_distance`` scaled), and
             each circle it finds is located again at full resolution in a crop

@@ -27,7 +27,7 @@ __all__ = ["hsv_masks", "cv2_hough", "cv2_moments", "cv2_hough_circles"]
 
 def hsv_masks(bgr: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """The (H, W) uint8 masks (0 / 255) of red and blue in an (H, W, 3) uint8 BGR image, by ``cv2.inRange`` (the
-    way OpenCV users threshold colour, several times faster than NumPy comparisons of the channels)."""
+    way OpenCV users threshold colour)."""
     hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
     red = cv2.bitwise_or(cv2.inRange(hsv, (0, 90, 40), (10, 255, 255)),
                          cv2.inRange(hsv, (170, 90, 40), (255, 255, 255)))
