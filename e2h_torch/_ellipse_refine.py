@@ -102,7 +102,8 @@ def padded_points(pts: EdgePoints, n: int) -> Tuple[torch.Tensor, torch.Tensor, 
 
 def _inward_cos(normal: torch.Tensor, towards: torch.Tensor) -> torch.Tensor:
     """(n, P) cosine between the unit gradients ``normal`` (n, P, 2) and ``-towards`` (outward directions)."""
-    return -(normal * towards).sum(-1) / torch.linalg.vector_norm(towards, dim=-1).clamp_min(1e-9)
+    dot = normal[..., 0] * towards[..., 0] + normal[..., 1] * towards[..., 1]
+    return -dot / torch.linalg.vector_norm(towards, dim=-1).clamp_min(1e-9)
 
 
 def _direction_ok(normal: torch.Tensor, towards: torch.Tensor, sign: torch.Tensor) -> torch.Tensor:
@@ -194,7 +195,7 @@ def fit_ellipses(pts: EdgePoints, origin: torch.Tensor, coarse: torch.Tensor, *,
         wm = torch.where(mask, weight, torch.zeros_like(weight))
         sw = wm.sum(-1, keepdim=True)
         has = sw > 1e-9
-        mean = (xy * wm[..., None]).sum(-2, keepdim=True) / sw.clamp_min(1e-9)[..., None]
+        mean = (wm[:, None, :] @ xy) / sw.clamp_min(1e-9)[..., None]
         dist = (torch.linalg.vector_norm(xy - mean, dim=-1) * wm).sum(-1, keepdim=True) / sw.clamp_min(1e-9)
         centre = torch.where(has[..., None], mean, centre)
         radius = torch.where(has, dist, radius)

@@ -114,14 +114,18 @@ def _check_points(points: object, weights: object, mask: object) -> Tuple[torch.
 
 
 def _design(u: torch.Tensor) -> torch.Tensor:
-    """(B, N, 3, 6): at each point (B, N, 2) the monomials ``z = (x^2, xy, y^2, x, y, 1)`` and their derivatives
-    ``dz/dx``, ``dz/dy``. A conic's value and gradient at the points are one product with its coefficients
-    (:func:`_sampson_parts`); the points stay fixed over a fit, so this is built once per fit."""
+    """(B, 6, 3, N): at each point (B, N, 2) the monomials ``z = (x^2, xy, y^2, x, y, 1)`` (index 0 of the third
+    axis) and their derivatives ``dz/dx``, ``dz/dy`` (1, 2). A conic's value and gradient at the points are one
+    product with its coefficients (:func:`_design_times`); the points stay fixed over a fit, so this is built once
+    per fit. Points last: every product over the points is one matrix product per point set."""
     x, y = u[..., 0], u[..., 1]
     zero, one = torch.zeros_like(x), torch.ones_like(x)
-    return torch.stack([x * x, x * y, y * y, x, y, one,
-                        2 * x, y, zero, one, zero, zero,
-                        zero, x, 2 * y, zero, one, zero], dim=-1).view(*x.shape, 3, 6)
+    return torch.stack([x * x, 2 * x, zero,
+                        x * y, y, x,
+                        y * y, zero, 2 * y,
+                        x, one, zero,
+                        y, zero, one,
+                        one, zero, zero], dim=1).view(x.shape[0], 6, 3, x.shape[1])
 
 
 def _ridge(m: torch.Tensor, rel: float) -> torch.Tensor:
@@ -133,14 +137,14 @@ def _ridge(m: torch.Tensor, rel: float) -> torch.Tensor:
 
 
 def _halir_flusser(zs: torch.Tensor, w: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Direct ellipse fit on normalised points (their :func:`_design` ``zs``, (B, N, 3, 6)) with weights ``w``
+    """Direct ellipse fit on normalised points (their :func:`_design` ``zs``, (B, 6, 3, N)) with weights ``w``
     (B, N) summing to 1.
 
     Returns the unit-norm conic (B, 6) and a bool ``ok`` (B,) (factorisations succeeded, S3 well conditioned).
     """
     eps = torch.finfo(zs.dtype).eps
-    z = zs[..., 0, :]
-    s = (z * w[..., None]).transpose(-1, -2) @ z  # (B, 6, 6) weighted scatter
+    z = zs[:, :, 0, :]  # (B, 6, N)
+    s = (z * w[:, None, :]) @ z.transpose(-1, -2)  # (B, 6, 6) weighted scatter
     s1, s2, s3 = s[..., :3, :3], s[..., :3, 3:], s[..., 3:, 3:]
     # S3 = [[xx, xy, x], [xy, yy, y], [x, y, 1]]: singular for collinear points; its conditioning is checked
     ev3 = torch.linalg.eigvalsh(s3.detach())
@@ -170,11 +174,18 @@ def _unit_conic(theta: torch.Tensor) -> torch.Tensor:
     return theta * (sign / theta.norm(dim=-1).clamp_min(torch.finfo(theta.dtype).tiny))[..., None]
 
 
+def _design_times(zs: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """(B, 3, N): the value and gradient (f, fx, fy) of the conics ``theta`` (B, 6) at the points of design ``zs``
+    (B, 6, 3, N, :func:`_design`): one vector-matrix product per point set."""
+    b, _, _, n = zs.shape
+    return (theta[:, None, :] @ zs.view(b, 6, 3 * n)).view(b, 3, n)
+
+
 def _sampson_parts(theta: torch.Tensor, zs: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Algebraic value f (B, N) and gradient (gx, gy) (B, N) of the conics (B, 6) at the points of design ``zs``
-    (B, N, 3, 6, :func:`_design`)."""
-    v = (zs @ theta[:, None, :, None])[..., 0]  # (B, N, 3)
-    return v[..., 0], v[..., 1], v[..., 2]
+    (B, 6, 3, N, :func:`_design`)."""
+    v = _design_times(zs, theta)
+    return v[:, 0], v[:, 1], v[:, 2]
 
 
 def _sampson(theta: torch.Tensor, zs: torch.Tensor) -> torch.Tensor:
@@ -184,15 +195,15 @@ def _sampson(theta: torch.Tensor, zs: torch.Tensor) -> torch.Tensor:
 
 
 def _sampson_jacobian(theta: torch.Tensor, zs: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Sampson distance r (B, N) and its derivative with respect to the conic (B, N, 6)."""
-    v = (zs @ theta[:, None, :, None])[..., 0]  # (B, N, 3) value, gx, gy
-    val, grad = v[..., 0], v[..., 1:]
-    g2 = grad.square().sum(-1).clamp_min(torch.finfo(zs.dtype).tiny ** 0.5)
+    """Sampson distance r (B, N) and its derivative with respect to the conic (B, 6, N: points last, as ``zs``)."""
+    v = _design_times(zs, theta)  # (B, 3, N) value, gx, gy
+    val, gx, gy = v[:, 0:1], v[:, 1:2], v[:, 2:3]
+    g2 = (gx * gx + gy * gy).clamp_min(torch.finfo(zs.dtype).tiny ** 0.5)
     g = torch.sqrt(g2)
     # d(val / g) = dz / g - val / g^3 (gx dzx + gy dzy)
-    tangent = (grad[..., :, None] * zs[..., 1:, :]).sum(-2)  # (B, N, 6)
-    jac = zs[..., 0, :] / g[..., None] - (val / (g2 * g))[..., None] * tangent
-    return val / g, jac
+    tangent = gx * zs[:, :, 1, :] + gy * zs[:, :, 2, :]  # (B, 6, N)
+    jac = zs[:, :, 0, :] / g - (val / (g2 * g)) * tangent
+    return (val / g)[:, 0], jac
 
 
 def _gauss_newton(theta: torch.Tensor, zs: torch.Tensor, w: torch.Tensor, iters: int,
@@ -208,9 +219,9 @@ def _gauss_newton(theta: torch.Tensor, zs: torch.Tensor, w: torch.Tensor, iters:
         if robust is not None:
             wt = w * (1.0 - (r.detach() / robust).square()).clamp_min(0.0).square()
         cost_now = (wt * r.square()).sum(-1)
-        jw = jac * wt[..., None]
-        h = jw.transpose(-1, -2) @ jac  # (B, 6, 6)
-        gvec = (jw * r[..., None]).sum(-2)
+        jw = jac * wt[:, None, :]
+        h = jw @ jac.transpose(-1, -2)  # (B, 6, 6)
+        gvec = (jw @ r[..., None])[..., 0]
         scale = h.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None] / 6
         h = _ridge(h + scale * theta[..., :, None] * theta[..., None, :], 64 * torch.finfo(zs.dtype).eps)
         step, info = torch.linalg.solve_ex(h, -gvec[..., None])
@@ -276,9 +287,9 @@ def _denormalise_conic(theta: torch.Tensor, mean: torch.Tensor, scale: torch.Ten
 
 def _normalise(points: torch.Tensor, w: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Centre on the weighted centroid and scale to RMS distance sqrt(2): (u, mean (B, 2), scale (B,))."""
-    mean = (points * w[..., None]).sum(-2)
+    mean = (w[:, None, :] @ points)[:, 0]
     q = points - mean[:, None, :]
-    ms = (w * q.square().sum(-1)).sum(-1)
+    ms = (w * (q[..., 0].square() + q[..., 1].square())).sum(-1)
     scale = torch.sqrt(0.5 * ms).clamp_min(torch.finfo(points.dtype).eps)
     return q / scale[:, None, None], mean, scale
 
@@ -286,7 +297,7 @@ def _normalise(points: torch.Tensor, w: torch.Tensor) -> Tuple[torch.Tensor, tor
 def _fit_normalised(points: torch.Tensor, w_in: torch.Tensor, usable: torch.Tensor, n_used: torch.Tensor,
                     refine_iters: int, robust_px: Optional[float], min_points: int):
     """The fit of :func:`fit_ellipse` in normalised coordinates (B >= 1, arguments checked): ``(theta (B, 6), the
-    points' design (B, N, 3, 6, :func:`_design`), mean (B, 2), scale (B,), normalised weights (B, N), enough (B,),
+    points' design (B, 6, 3, N, :func:`_design`), mean (B, 2), scale (B,), normalised weights (B, N), enough (B,),
     ok (B,))``."""
     wd = _work_dtype(points.device)
     n = points.shape[1]
@@ -389,11 +400,11 @@ def fit_ellipse(
     rms = torch.sqrt((wn * r.square()).sum(-1))
     n_eff = 1.0 / wn.square().sum(-1).clamp_min(torch.finfo(wd).tiny)
     sigma2 = rms.square() * n_eff / (n_eff - 5.0).clamp_min(1.0)
-    jw = jac * wn[..., None]
-    h = jw.transpose(-1, -2) @ jac
+    jw = jac * wn[:, None, :]
+    h = jw @ jac.transpose(-1, -2)
     h = h + h.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None] / 6 * theta[..., :, None] * theta[..., None, :]
     hinv = torch.linalg.solve_ex(_ridge(h, 64 * torch.finfo(wd).eps), torch.eye(6, dtype=wd, device=dev).expand_as(h))[0]
-    meat = (jw.transpose(-1, -2) @ jw)  # sum w^2 J^T J (unit-variance residuals)
+    meat = jw @ jw.transpose(-1, -2)  # sum w^2 J^T J (unit-variance residuals)
     cov_theta = sigma2[..., None, None] * (hinv @ meat @ hinv)
     gc = _centre_gradient(theta)
     cov_c = gc @ cov_theta @ gc.transpose(-1, -2)
