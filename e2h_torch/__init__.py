@@ -19,6 +19,7 @@ import importlib
 from typing import TYPE_CHECKING, Any, Dict, List, Tuple
 
 from . import _threads  # noqa: F401  (first: OpenMP's wait policy is read when torch loads)
+from . import _allocator  # noqa: F401  (glibc malloc thresholds; see its docstring)
 
 __version__ = "0.1.0"
 

@@ -44,7 +44,7 @@ from torch.profiler import record_function
 
 from ._hough_refine import crop_edge_points, crops, fit_in_crops, to_full_resolution
 from ._hough_search import SIGNS
-from ._hough_vote import EdgePoints
+from ._hough_vote import EdgePoints, norm_xy
 from .ellipse import fit_conic, fit_ellipse
 
 #: Cosine of the largest angle between an edge point's gradient and the expected normal (radial in round 1,
@@ -103,7 +103,7 @@ def padded_points(pts: EdgePoints, n: int) -> Tuple[torch.Tensor, torch.Tensor, 
 def _inward_cos(normal: torch.Tensor, towards: torch.Tensor) -> torch.Tensor:
     """(n, P) cosine between the unit gradients ``normal`` (n, P, 2) and ``-towards`` (outward directions)."""
     dot = normal[..., 0] * towards[..., 0] + normal[..., 1] * towards[..., 1]
-    return -dot / torch.linalg.vector_norm(towards, dim=-1).clamp_min(1e-9)
+    return -dot / norm_xy(towards).clamp_min(1e-9)
 
 
 def _direction_ok(normal: torch.Tensor, towards: torch.Tensor, sign: torch.Tensor) -> torch.Tensor:
@@ -126,7 +126,7 @@ def _annulus(xy: torch.Tensor, normal: torch.Tensor, used: torch.Tensor, centre:
         spread = radius * (1.0 - q) / (1.0 + q)  # half difference of the axes, at most
         lo, hi = radius - spread - margin, radius + spread + margin
     rel = xy - centre
-    d = torch.linalg.vector_norm(rel, dim=-1)
+    d = norm_xy(rel)
     return used & (d >= lo) & (d <= hi) & _direction_ok(normal, rel, sign)
 
 
@@ -136,7 +136,7 @@ def _conic_values(conic: torch.Tensor, xy: torch.Tensor) -> Tuple[torch.Tensor, 
     x, y = xy[..., 0], xy[..., 1]
     val = a * x * x + b * x * y + c * y * y + d * x + e * y + f
     g = torch.stack([2 * a * x + b * y + d, b * x + 2 * c * y + e], -1)
-    return val / torch.linalg.vector_norm(g, dim=-1).clamp_min(1e-12), g
+    return val / norm_xy(g).clamp_min(1e-12), g
 
 
 def perimeter_coverage(params: torch.Tensor, xy: torch.Tensor, mask: torch.Tensor, sectors: int = SECTORS) -> torch.Tensor:
@@ -196,7 +196,7 @@ def fit_ellipses(pts: EdgePoints, origin: torch.Tensor, coarse: torch.Tensor, *,
         sw = wm.sum(-1, keepdim=True)
         has = sw > 1e-9
         mean = (wm[:, None, :] @ xy) / sw.clamp_min(1e-9)[..., None]
-        dist = (torch.linalg.vector_norm(xy - mean, dim=-1) * wm).sum(-1, keepdim=True) / sw.clamp_min(1e-9)
+        dist = (norm_xy(xy - mean) * wm).sum(-1, keepdim=True) / sw.clamp_min(1e-9)
         centre = torch.where(has[..., None], mean, centre)
         radius = torch.where(has, dist, radius)
     # only the points the rounds can use are fitted (one host synchronisation): the crops hold other edges too
@@ -246,7 +246,7 @@ def prefer_circle(circles: torch.Tensor, origin: torch.Tensor, rms_px: torch.Ten
     w = w / w.sum(-1, keepdim=True).clamp_min(1e-12)
     r = circles[:, 2:3].detach()
     r = r - (sigma ** 2 + 0.5) / (2.0 * r.clamp_min(1.0))  # the ridge's radius, as the ellipse was fitted
-    d = torch.linalg.vector_norm(xy.detach() - (circles[:, :2].detach() - origin)[:, None], dim=-1)
+    d = norm_xy(xy.detach() - (circles[:, :2].detach() - origin)[:, None])
     rss_c = (w * (d - r).square()).sum(-1)  # per unit weight, like rms_px ** 2
     rss_e = rms_px.detach().square().clamp_min(1e-12)
     n_eff = 1.0 / w.square().sum(-1).clamp_min(1e-12)

@@ -56,15 +56,19 @@ def crops(images: torch.Tensor, owner: torch.Tensor, centres: torch.Tensor, size
     full = size + 2 * pad
     if h >= full and w >= full and not images.requires_grad:
         x0, y0 = ix - pad, iy - pad
-        # with a pad, one host synchronisation (eager only): whether every padded crop lies inside its image
-        inside = pad == 0 or (not torch.compiler.is_compiling()
-                              and bool(((x0 >= 0) & (y0 >= 0) & (x0 <= w - full) & (y0 <= h - full)).all()))
-        if inside:
-            # windows of a sliding-window view: rows of ``full`` elements copied, no border to replicate
-            st, sc, sh, sw = images.stride()
-            view = images.as_strided((t, c, h - full + 1, w - full + 1, full, full), (st, sc, sh, sw, sh, sw),
-                                     images.storage_offset())
-            return view[owner, :, y0, x0], origins
+        if pad == 0 or torch.compiler.is_compiling():
+            if pad == 0:
+                # windows of a sliding-window view: rows of ``full`` elements copied, no border to replicate
+                st, sc, sh, sw = images.stride()
+                view = images.as_strided((t, c, h - full + 1, w - full + 1, full, full),
+                                         (st, sc, sh, sw, sh, sw), images.storage_offset())
+                return view[owner, :, y0, x0], origins
+        else:
+            # with a pad, one host synchronisation (eager only): the corners, to check that every padded crop
+            # lies inside its image and to copy each as one slice (many times faster than a gather)
+            corners = torch.stack([owner, x0, y0]).tolist()
+            if all(0 <= x <= w - full and 0 <= y <= h - full for x, y in zip(corners[1], corners[2])):
+                return torch.stack([images[o, :, y:y + full, x:x + full] for o, x, y in zip(*corners)]), origins
     ar = torch.arange(-pad, size + pad, device=images.device)
     xs = (ix[:, None] + ar).clamp(0, w - 1)  # (N, S)
     ys = (iy[:, None] + ar).clamp(0, h - 1)

@@ -138,23 +138,25 @@ def evidence_maps(input: torch.Tensor, colours: Sequence[str], thresholds: Seque
         return torch.cat([evidence_maps(input[i : i + step], colours, thresholds, softnesses, min_brightness)
                           for i in range(0, b, step)], dim=0)
     if input.dtype == torch.uint8:
+        # float32 of the exact int16 sums: torch's float arithmetic on an integer operand converts element by
+        # element, several times slower than converting once
         scale = 255.0
         planes = [input[:, i : i + 1] for i in range(3)]
-        total = planes[0].to(torch.int16)
-        total += planes[1]
-        total += planes[2]
-        denom = total.to(torch.float32).add_(_CHROMA_EPS * scale)
+        total = input.sum(dim=1, keepdim=True, dtype=torch.int16).to(torch.float32)
+        lit = torch.sigmoid((total * (1.0 / (3.0 * scale)) - min_brightness) * (4.0 / min_brightness))
+        denom = total.add_(_CHROMA_EPS * scale)
 
         def difference(own: int, other1: int, other2: int) -> torch.Tensor:
-            return planes[own].to(torch.int16).sub_(torch.maximum(planes[other1], planes[other2]))
+            diff = planes[own].to(torch.int16).sub_(torch.maximum(planes[other1], planes[other2]))
+            return diff.to(torch.float32)
     else:
         scale = 1.0
         total = input.sum(dim=1, keepdim=True)
         denom = total + _CHROMA_EPS
+        lit = torch.sigmoid((total * (1.0 / (3.0 * scale)) - min_brightness) * (4.0 / min_brightness))
 
         def difference(own: int, other1: int, other2: int) -> torch.Tensor:
             return input[:, own : own + 1] - torch.maximum(input[:, other1 : other1 + 1], input[:, other2 : other2 + 1])
-    lit = torch.sigmoid((total * (1.0 / (3.0 * scale)) - min_brightness) * (4.0 / min_brightness))
     maps = []
     for colour, threshold, softness in zip(colours, thresholds, softnesses):
         own, others = _COLOUR_CHANNELS[colour]

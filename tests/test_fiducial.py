@@ -174,6 +174,23 @@ def test_crops_are_the_image_slices(layout):
     assert tuple(int(v) for v in origin[0]) == (round(inside[0]) - size // 2, round(inside[1]) - size // 2)
 
 
+def test_padded_crops_are_the_slices_of_the_replicate_padded_image():
+    """Padded crops (the fine stage's, for its filter): inside the image one slice each, near a border the
+    gather with a replicated border; both equal the slices of the replicate-padded frames."""
+    from e2h_torch._hough_refine import crops as _crops
+
+    frames = torch.randint(0, 256, (3, 3, 50, 64), dtype=torch.uint8, generator=torch.Generator().manual_seed(4))
+    size, pad = 15, 2
+    padded = torch.nn.functional.pad(frames.float(), (pad,) * 4, mode="replicate").to(torch.uint8)
+    for centres, owner in (([[20.0, 15.0], [40.4, 30.6], [33.0, 24.0]], [0, 2, 2]),  # all inside: slices
+                           ([[20.0, 15.0], [8.0, 8.0], [60.0, 45.0]], [1, 0, 2])):  # two reach a border
+        got, origin = _crops(frames, torch.tensor(owner), torch.tensor(centres), size, pad)
+        assert got.shape == (3, 3, size + 2 * pad, size + 2 * pad)
+        for i, o in enumerate(owner):
+            x0, y0 = (int(v) for v in origin[i])
+            assert torch.equal(got[i], padded[o, :, y0 : y0 + size + 2 * pad, x0 : x0 + size + 2 * pad])
+
+
 @pytest.mark.parametrize("centre", [(40.2, 30.7), (3.0, 2.0), (76.0, 55.0)])
 def test_filtered_crop_equals_crop_of_filtered_frame(centre):
     """The fine stage filters padded crops; inside the image that is exactly the filtered frame's crop."""
