@@ -5,7 +5,7 @@ light's intensity does not move; see :func:`colour_evidence`.
 """
 from __future__ import annotations
 
-from typing import Sequence, Tuple
+from typing import Dict, Sequence, Tuple
 
 import torch
 
@@ -120,6 +120,45 @@ def colour_evidence(
     return evidence_maps(input, (colour,), (threshold,), (softness,), min_brightness)
 
 
+def _lit(total: torch.Tensor, scale: float, min_brightness: float) -> torch.Tensor:
+    """The brightness term of :func:`colour_evidence` from ``total = R + G + B`` (in units of ``1 / scale``)."""
+    return torch.sigmoid((total * (1.0 / (3.0 * scale)) - min_brightness) * (4.0 / min_brightness))
+
+
+def _evidence(difference: torch.Tensor, denom: torch.Tensor, lit: torch.Tensor, threshold, softness) -> torch.Tensor:
+    """:func:`colour_evidence` from the excess ``c_own - max(c_other)`` over ``denom = R + G + B + eps``."""
+    return torch.sigmoid((difference / denom - threshold) / softness) * lit
+
+
+#: uint8 lookup tables of :func:`evidence_maps`: rows ``c_own - max(c_other) + 255`` (511), columns ``R + G + B``
+#: (766); at most :data:`_MAX_TABLES` kept, keyed by the parameters' values.
+_TABLES: Dict[tuple, torch.Tensor] = {}
+_MAX_TABLES = 8
+_TABLE_TOTALS = 766
+
+
+def _uint8_table(threshold, softness, min_brightness: float) -> torch.Tensor:
+    """The (511 * 766,) float32 evidence of every (excess, total) pair of uint8 RGB, by :func:`_evidence` itself
+    (the same operations on the same float32 values as per pixel; torch's vectorised sigmoid and its scalar tail
+    may round one ulp apart)."""
+    key = tuple(float(v) if isinstance(v, torch.Tensor) else v for v in (threshold, softness)) + (
+        str(getattr(threshold, "dtype", float)), str(getattr(softness, "dtype", float)), float(min_brightness))
+    table = _TABLES.get(key)
+    if table is None:
+        total = torch.arange(_TABLE_TOTALS, dtype=torch.int16).to(torch.float32)[None, :]
+        diff = torch.arange(-255, 256, dtype=torch.int16).to(torch.float32)[:, None]
+        lit = _lit(total, 255.0, min_brightness)
+        table = _evidence(diff, total + _CHROMA_EPS * 255.0, lit, threshold, softness).reshape(-1).contiguous()
+        if len(_TABLES) >= _MAX_TABLES:
+            _TABLES.pop(next(iter(_TABLES)))
+        _TABLES[key] = table
+    return table
+
+
+def _records_grad(values: Sequence) -> bool:
+    return torch.is_grad_enabled() and any(isinstance(v, torch.Tensor) and v.requires_grad for v in values)
+
+
 def evidence_maps(input: torch.Tensor, colours: Sequence[str], thresholds: Sequence, softnesses: Sequence,
                   min_brightness: float) -> torch.Tensor:
     """:func:`colour_evidence` of several colours at once (unchecked): (B, len(colours), H, W).
@@ -129,7 +168,11 @@ def evidence_maps(input: torch.Tensor, colours: Sequence[str], thresholds: Seque
     ``(c_own - c_other) / (s + e)``: one division, no (B, 3, H, W)
     chromaticity. uint8 input is not converted to float as a whole: sums and
     differences of its channels are exact in int16 and the scale 1/255 is
-    folded into the constants (the same values up to float rounding).
+    folded into the constants (the same values up to float rounding). uint8
+    input on CPU without autograd (thresholds that do not require grad, or
+    grad mode off) reads the evidence of each pixel's (excess, sum) pair from a
+    table computed by the same operations (the same values to one float32
+    rounding, tested), five passes over the image instead of fifteen.
     """
     b, _, h, w = input.shape
     if input.device.type == "cpu" and b > 1 and b * h * w > _CPU_CHUNK_PIXELS and not torch.compiler.is_compiling():
@@ -137,29 +180,37 @@ def evidence_maps(input: torch.Tensor, colours: Sequence[str], thresholds: Seque
         step = max(1, _CPU_CHUNK_PIXELS // (h * w))
         return torch.cat([evidence_maps(input[i : i + step], colours, thresholds, softnesses, min_brightness)
                           for i in range(0, b, step)], dim=0)
+    maps = []
     if input.dtype == torch.uint8:
-        # float32 of the exact int16 sums: torch's float arithmetic on an integer operand converts element by
-        # element, several times slower than converting once
         scale = 255.0
         planes = [input[:, i : i + 1] for i in range(3)]
-        total = input.sum(dim=1, keepdim=True, dtype=torch.int16).to(torch.float32)
-        lit = torch.sigmoid((total * (1.0 / (3.0 * scale)) - min_brightness) * (4.0 / min_brightness))
-        denom = total.add_(_CHROMA_EPS * scale)
+        isum = input.sum(dim=1, keepdim=True, dtype=torch.int16)
 
         def difference(own: int, other1: int, other2: int) -> torch.Tensor:
-            diff = planes[own].to(torch.int16).sub_(torch.maximum(planes[other1], planes[other2]))
-            return diff.to(torch.float32)
+            return planes[own].to(torch.int16).sub_(torch.maximum(planes[other1], planes[other2]))
+
+        if (input.device.type == "cpu" and not torch.compiler.is_compiling()
+                and not _records_grad(list(thresholds) + list(softnesses))):
+            for colour, threshold, softness in zip(colours, thresholds, softnesses):
+                own, others = _COLOUR_CHANNELS[colour]
+                index = difference(own, *others).to(torch.int32).add_(255).mul_(_TABLE_TOTALS).add_(isum)
+                table = _uint8_table(threshold, softness, min_brightness)
+                maps.append(torch.index_select(table, 0, index.view(-1)).view(index.shape))
+            return maps[0] if len(maps) == 1 else torch.cat(maps, dim=1)
+        # float32 of the exact int16 sums: torch's float arithmetic on an integer operand converts element by
+        # element, several times slower than converting once
+        total = isum.to(torch.float32)
+        lit = _lit(total, scale, min_brightness)
+        denom = total.add_(_CHROMA_EPS * scale)
+        diff_of = lambda *channels: difference(*channels).to(torch.float32)  # noqa: E731
     else:
-        scale = 1.0
         total = input.sum(dim=1, keepdim=True)
         denom = total + _CHROMA_EPS
-        lit = torch.sigmoid((total * (1.0 / (3.0 * scale)) - min_brightness) * (4.0 / min_brightness))
+        lit = _lit(total, 1.0, min_brightness)
 
-        def difference(own: int, other1: int, other2: int) -> torch.Tensor:
+        def diff_of(own: int, other1: int, other2: int) -> torch.Tensor:
             return input[:, own : own + 1] - torch.maximum(input[:, other1 : other1 + 1], input[:, other2 : other2 + 1])
-    maps = []
     for colour, threshold, softness in zip(colours, thresholds, softnesses):
         own, others = _COLOUR_CHANNELS[colour]
-        excess = difference(own, *others) / denom
-        maps.append(torch.sigmoid((excess - threshold) / softness) * lit)
+        maps.append(_evidence(diff_of(own, *others), denom, lit, threshold, softness))
     return maps[0] if len(maps) == 1 else torch.cat(maps, dim=1)

@@ -14,7 +14,7 @@ from e2h_torch import _allocator
 GLIBC = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
 
 # In a fresh process: import e2h_torch, then make a 24 MiB torch tensor and free it; print whether the thresholds
-# were set, the MiB the block added to mmapped memory, and the MiB of free memory left at the heap's top.
+# were set, the MiB the block added to mmapped memory, and the MiB of free memory the heap keeps after it.
 _CHILD = textwrap.dedent("""
     import ctypes
     import e2h_torch, torch
@@ -28,7 +28,7 @@ _CHILD = textwrap.dedent("""
     x = torch.empty(24 * 2**20, dtype=torch.uint8).fill_(1)
     mapped = libc.mallinfo2().hblkhd - before
     del x
-    print(_allocator.APPLIED, mapped / 2**20, libc.mallinfo2().keepcost / 2**20)
+    print(_allocator.APPLIED, mapped / 2**20, libc.mallinfo2().fordblks / 2**20)
 """)
 
 

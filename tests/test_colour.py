@@ -105,3 +105,39 @@ def test_cpu_sub_batches_give_the_same_evidence(monkeypatch):
     monkeypatch.setattr(colour, "_CPU_CHUNK_PIXELS", 2 * 12 * 16)  # sub-batches of 2, 2 and 1 frames
     split = colour.evidence_maps(x, ("red", "blue"), (0.2, 0.25), (0.04, 0.05), 0.06)
     assert split.shape == (5, 2, 12, 16) and torch.equal(whole, split)
+
+
+def test_uint8_table_equals_the_per_pixel_evidence():
+    """CPU inference on uint8 reads a table computed by the same operations: the float32 values of the per-pixel
+    computation (the path taken when a threshold requires grad), for every (excess, sum) pair, to the bit but for
+    torch's sigmoid, whose vectorised loop and scalar tail may round one ulp apart."""
+    import e2h_torch.colour as colour
+
+    every = torch.stack(torch.meshgrid(torch.arange(256), torch.arange(256), indexing="ij"), 0)  # all (R, G) pairs
+    images = [torch.cat([every, b * torch.ones_like(every[:1])], 0)[None].to(torch.uint8) for b in (0, 37, 128, 255)]
+    images.append(torch.randint(0, 256, (3, 3, 29, 31), dtype=torch.uint8, generator=torch.Generator().manual_seed(7)))
+    thresholds = [torch.tensor(0.2), torch.tensor(0.3)]
+    softnesses = [torch.tensor(0.04), torch.tensor(0.05)]
+    trainable = [t.clone().requires_grad_() for t in thresholds]
+    for x in images:
+        table = colour.evidence_maps(x, ("red", "blue"), thresholds, softnesses, 0.06)
+        direct = colour.evidence_maps(x, ("red", "blue"), trainable, softnesses, 0.06)
+        assert direct.requires_grad and not table.requires_grad
+        assert torch.allclose(table, direct.detach(), rtol=1.2e-7, atol=0.0)  # one float32 ulp
+        assert (table == direct.detach()).float().mean() > 0.99
+    direct.sum().backward()  # the per-pixel path keeps the parameters' gradients
+    assert all(t.grad is not None and torch.isfinite(t.grad).all() for t in trainable)
+
+
+def test_uint8_tables_are_cached_per_parameters_and_bounded():
+    import e2h_torch.colour as colour
+
+    x = torch.randint(0, 256, (1, 3, 8, 8), dtype=torch.uint8, generator=torch.Generator().manual_seed(8))
+    colour._TABLES.clear()
+    first = colour.evidence_maps(x, ("red",), (0.2,), (0.04,), 0.06)
+    assert len(colour._TABLES) == 1
+    assert torch.equal(colour.evidence_maps(x, ("red",), (0.2,), (0.04,), 0.06), first) and len(colour._TABLES) == 1
+    for i in range(2 * colour._MAX_TABLES):
+        other = colour.evidence_maps(x, ("red",), (0.5 + 0.01 * i,), (0.04,), 0.06)
+        assert not torch.equal(other, first)
+    assert len(colour._TABLES) == colour._MAX_TABLES

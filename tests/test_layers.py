@@ -19,7 +19,7 @@ PACKAGE = Path(e2h_torch.__file__).parent
 
 #: The allowed order, lowest layer first; module names are relative to the package ("io.video").
 LAYERS: List[Tuple[str, Tuple[str, ...]]] = [
-    ("base", ("_threads", "_checks", "_backends", "_cli_common", "calibration", "config", "_selection", "_hysteresis", "track", "geometry",
+    ("base", ("_threads", "_allocator", "_checks", "_backends", "_cli_common", "calibration", "config", "_selection", "_hysteresis", "track", "geometry",
               "camera_models", "pinhole", "ellipse", "io.tables", "synthetic")),
     ("ops", ("filters", "colour", "_edges_strips", "_canny_opencv", "edges")),
     # _edges_opencv and _flat_tiles produce the Hough stage's edge points (_hough_vote.EdgePoints).

@@ -19,12 +19,18 @@ ones (the fits). The stages are the detector's ``record_function`` ranges:
 - ``other``: what lies outside these ranges (argument checks, sub-batching,
   the result's assembly).
 
+It also prints the timed pass's kernel (system) time and minor page faults per
+frame: ``E2H_TORCH_MALLOC=default`` runs it with glibc's own malloc thresholds
+instead of the ones importing e2h_torch sets (``e2h_torch._allocator``).
+
     OMP_NUM_THREADS=1 python tools/profile_detector.py              # 1 thread
+    E2H_TORCH_MALLOC=default OMP_NUM_THREADS=1 python tools/profile_detector.py
     python tools/profile_detector.py --batch 8 --duration 2 --threads 2
 """
 from __future__ import annotations
 
 import argparse
+import resource
 import sys
 import tempfile
 import time
@@ -39,6 +45,7 @@ from torch.profiler import ProfilerActivity, profile
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy_tracker import CONDITIONS, render_decoded  # noqa: E402  (a sibling tool)
 
+from e2h_torch import _allocator  # noqa: E402
 from e2h_torch.config import load_config  # noqa: E402
 from e2h_torch.fiducial import FiducialDetector  # noqa: E402
 from e2h_torch.simulation import RunConfig  # noqa: E402
@@ -53,16 +60,20 @@ def stage_times(detector: FiducialDetector, frames: torch.Tensor, batch: int) ->
         for s in range(0, min(len(frames), 2 * batch), batch):  # warm-up (first-call allocations)
             detector(frames[s : s + batch])
         with profile(activities=[ProfilerActivity.CPU]) as prof:
+            r0 = resource.getrusage(resource.RUSAGE_SELF)
             t0 = time.perf_counter()
             for s in range(0, len(frames), batch):
                 detector(frames[s : s + batch])
             wall = time.perf_counter() - t0
+            r1 = resource.getrusage(resource.RUSAGE_SELF)
     out: Dict[str, float] = defaultdict(float)
     for e in prof.key_averages():
         for prefix in ("e2h.fiducial.", "e2h.fine."):
             if e.key.startswith(prefix):
                 out[e.key[len(prefix):]] += e.cpu_time_total / 1e6
     out["wall"] = wall
+    out["faults"] = float(r1.ru_minflt - r0.ru_minflt)
+    out["system"] = r1.ru_stime - r0.ru_stime
     return out
 
 
@@ -105,6 +116,9 @@ def main() -> None:
                         f"{100 * (totals['fine'] - parts) / wall:6.1f}%")
     rows.append(f"{'other':22s} {1e3 * max(0.0, wall - inside) / n:9.2f} {100 * max(0.0, wall - inside) / wall:6.1f}%")
     rows.append(f"{'detector (wall)':22s} {1e3 * wall / n:9.2f} {100.0:6.1f}%  ({n / wall:.1f} frames/s)")
+    rows.append(f"kernel (system) time {1e3 * totals['system'] / n:.2f} ms/frame, {totals['faults'] / n:.0f} minor page "
+                f"faults/frame; glibc malloc thresholds {'set' if _allocator.APPLIED else 'as glibc sets them'} "
+                f"(E2H_TORCH_MALLOC=default keeps glibc's)")
     print("\n".join(rows))
 
 
