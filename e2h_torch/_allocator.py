@@ -5,10 +5,10 @@ operation (one (8, 1, 240, 426) float32 plane is 3.3 MB). glibc's malloc
 serves blocks above its mmap threshold with fresh pages from the kernel and,
 whatever the threshold, hands the free top of its heap back to the kernel as
 soon as it exceeds the trim threshold (by default twice the mmap threshold,
-which grows from 128 KiB with the blocks freed). Each such operation then
-page-faults and zero-fills its output before computing it: at 1 thread that
-made up about a third of ``FiducialDetector``'s time (``docs/benchmarks.md``,
-"Memory allocator", with the command that measures it).
+which grows from 128 KiB with the blocks freed). Whether each such operation
+then page-faults and zero-fills its output before computing it depends on
+what the process freed before (``docs/benchmarks.md``, "Memory allocator",
+has what it costs and the commands that measure it).
 
 On Linux with glibc, importing e2h_torch therefore sets, with ``mallopt``:
 
