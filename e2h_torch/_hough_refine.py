@@ -56,14 +56,13 @@ def crops(images: torch.Tensor, owner: torch.Tensor, centres: torch.Tensor, size
     full = size + 2 * pad
     if h >= full and w >= full and not images.requires_grad:
         x0, y0 = ix - pad, iy - pad
-        if pad == 0 or torch.compiler.is_compiling():
-            if pad == 0:
-                # windows of a sliding-window view: rows of ``full`` elements copied, no border to replicate
-                st, sc, sh, sw = images.stride()
-                view = images.as_strided((t, c, h - full + 1, w - full + 1, full, full),
-                                         (st, sc, sh, sw, sh, sw), images.storage_offset())
-                return view[owner, :, y0, x0], origins
-        else:
+        if pad == 0:
+            # windows of a sliding-window view: rows of ``full`` elements copied, no border to replicate
+            st, sc, sh, sw = images.stride()
+            view = images.as_strided((t, c, h - full + 1, w - full + 1, full, full), (st, sc, sh, sw, sh, sw),
+                                     images.storage_offset())
+            return view[owner, :, y0, x0], origins
+        if not torch.compiler.is_compiling():
             # with a pad, one host synchronisation (eager only): the corners, to check that every padded crop
             # lies inside its image and to copy each as one slice (many times faster than a gather)
             corners = torch.stack([owner, x0, y0]).tolist()

@@ -58,10 +58,9 @@ def _safe_norm(gx: torch.Tensor, gy: torch.Tensor) -> torch.Tensor:
 
 
 def norm_xy(v: torch.Tensor) -> torch.Tensor:
-    """Euclidean norms (...) of 2-vectors ``v`` (..., 2) as two products and a sum (a torch reduction over a
-    2-element axis costs several times that on CPU). A zero vector has norm ``sqrt(tiny)`` and gradient 0."""
-    x, y = v[..., 0], v[..., 1]
-    return torch.sqrt((x * x + y * y).clamp_min(torch.finfo(v.dtype).tiny))
+    """:func:`_safe_norm` of 2-vectors ``v`` (..., 2): two products and a sum (a torch reduction over a
+    2-element axis costs several times that on CPU); a zero vector has gradient 0."""
+    return _safe_norm(v[..., 0], v[..., 1])
 
 
 def flat_nonzero(mask: torch.Tensor) -> torch.Tensor:

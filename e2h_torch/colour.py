@@ -172,7 +172,8 @@ def evidence_maps(input: torch.Tensor, colours: Sequence[str], thresholds: Seque
     input on CPU without autograd (thresholds that do not require grad, or
     grad mode off) reads the evidence of each pixel's (excess, sum) pair from a
     table computed by the same operations (the same values to one float32
-    rounding, tested), five passes over the image instead of fifteen.
+    rounding, tested): integer index arithmetic and one gather per colour
+    instead of the float divisions and sigmoids.
     """
     b, _, h, w = input.shape
     if input.device.type == "cpu" and b > 1 and b * h * w > _CPU_CHUNK_PIXELS and not torch.compiler.is_compiling():
@@ -191,9 +192,11 @@ def evidence_maps(input: torch.Tensor, colours: Sequence[str], thresholds: Seque
 
         if (input.device.type == "cpu" and not torch.compiler.is_compiling()
                 and not _records_grad(list(thresholds) + list(softnesses))):
+            # row (excess + 255) * 766 + column (sum), in int32 throughout (mixed-dtype in-place ops are slow)
+            offset = isum.to(torch.int32).add_(255 * _TABLE_TOTALS)
             for colour, threshold, softness in zip(colours, thresholds, softnesses):
                 own, others = _COLOUR_CHANNELS[colour]
-                index = difference(own, *others).to(torch.int32).add_(255).mul_(_TABLE_TOTALS).add_(isum)
+                index = difference(own, *others).to(torch.int32).mul_(_TABLE_TOTALS).add_(offset)
                 table = _uint8_table(threshold, softness, min_brightness)
                 maps.append(torch.index_select(table, 0, index.view(-1)).view(index.shape))
             return maps[0] if len(maps) == 1 else torch.cat(maps, dim=1)
@@ -202,7 +205,9 @@ def evidence_maps(input: torch.Tensor, colours: Sequence[str], thresholds: Seque
         total = isum.to(torch.float32)
         lit = _lit(total, scale, min_brightness)
         denom = total.add_(_CHROMA_EPS * scale)
-        diff_of = lambda *channels: difference(*channels).to(torch.float32)  # noqa: E731
+
+        def diff_of(own: int, other1: int, other2: int) -> torch.Tensor:
+            return difference(own, other1, other2).to(torch.float32)
     else:
         total = input.sum(dim=1, keepdim=True)
         denom = total + _CHROMA_EPS
