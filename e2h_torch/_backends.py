@@ -20,15 +20,15 @@ import os
 import threading
 import types
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Dict, Iterator, List, Optional, Tuple
+from typing import Callable, ContextManager, Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
 import torch
 
 from ._checks import check_choice
 
-__all__ = ["BACKENDS", "cv2", "empty_cpu", "get_kernel", "map_images", "opencv_unusable_reason", "register_kernel",
-           "register_opencv_rule", "registered", "resolve"]
+__all__ = ["BACKENDS", "cv2", "empty_cpu", "get_kernel", "map_images", "opencv_per_image", "opencv_unusable_reason",
+           "register_kernel", "register_opencv_rule", "registered", "resolve"]
 
 #: The backend names every dispatched op accepts.
 BACKENDS = ("auto", "torch", "opencv")
@@ -158,12 +158,19 @@ class _OpenCVThreadCap:
     cv2.getNumThreads()`` threads on the cores, which slows both. In the
     calling thread the cap is ``torch.get_num_threads()``: OpenCV's default
     (every core) ignores ``OMP_NUM_THREADS`` and ``torch.set_num_threads``.
+    ``cv2.setNumThreads`` is called only where the effective count changes:
+    each change stops or starts the threads of OpenCV's pool (see
+    :func:`opencv_per_image`).
     """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._caps: List[int] = []
         self._saved = 0
+
+    def _apply(self, module: types.ModuleType, count: int) -> None:
+        if module.getNumThreads() != count:
+            module.setNumThreads(count)
 
     @contextlib.contextmanager
     def __call__(self, cap: int) -> Iterator[None]:
@@ -173,16 +180,28 @@ class _OpenCVThreadCap:
             if not self._caps:
                 self._saved = module.getNumThreads()
             self._caps.append(cap)
-            module.setNumThreads(min(self._saved, *self._caps))
+            self._apply(module, min(self._saved, *self._caps))
         try:
             yield
         finally:
             with self._lock:
                 self._caps.remove(cap)
-                module.setNumThreads(min(self._saved, *self._caps) if self._caps else self._saved)
+                self._apply(module, min(self._saved, *self._caps) if self._caps else self._saved)
 
 
 _CV2_CAP = _OpenCVThreadCap()
+
+
+def opencv_per_image() -> ContextManager[None]:
+    """A scope in which OpenCV's own thread pool stays at one thread: for a call that runs several OpenCV kernels
+    through :func:`map_images` (one image per worker, each capped at one thread anyway).
+
+    Each change of OpenCV's thread count stops or starts its pool's threads; every :func:`map_images` call
+    changes it twice (to one thread and back to the user's setting). Entered once around such a call (the
+    fiducial detector's), the count changes twice per call instead of twice per kernel; kernels that run in
+    the calling thread inside the scope are single-threaded. The user's setting comes back on exit.
+    """
+    return _CV2_CAP(1)
 
 
 def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None) -> None:

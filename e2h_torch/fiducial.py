@@ -35,6 +35,7 @@ Conventions: x = column, y = row, pixels, the top-left pixel's centre is (0, 0).
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from typing import Any, Mapping, NamedTuple, Optional, Sequence, Tuple
@@ -43,6 +44,7 @@ import torch
 from torch import nn
 from torch.profiler import record_function
 
+from . import _backends
 from ._checks import (IMAGE_DTYPES, check_bool, check_choice, check_image, check_not_meta, check_number,
                       check_odd_kernel_size, check_radius_range, check_thresholds)
 from .config import MIN_COARSE_RADIUS
@@ -274,14 +276,18 @@ class FiducialDetector(nn.Module):
         radii = self.radii_for(h, w)
         if frames.is_floating_point() and frames.dtype != fdt:
             frames = frames.to(fdt)
-        if dev.type == "cpu" and t > CPU_CHUNK and not torch.compiler.is_compiling():
-            # on CPU, coarse sub-batches whose intermediates stay in cache (each frame's proposals are
-            # independent of the others in its batch: the same values, tested)
-            parts = [self._coarse(frames[i : i + CPU_CHUNK], fdt, radii) for i in range(0, t, CPU_CHUNK)]
-            coarse = _Coarse(*(None if v[0] is None else torch.cat(v) for v in zip(*parts)))
-        else:
-            coarse = self._coarse(frames, fdt, radii)
-        return self._fine(frames, coarse, fdt)
+        eager_cpu = dev.type == "cpu" and not torch.compiler.is_compiling()
+        # on CPU, OpenCV's pool at one thread for the whole call: its kernels run one image per worker
+        # (_backends.map_images), and each change of its thread count restarts its threads
+        with _backends.opencv_per_image() if eager_cpu else contextlib.nullcontext():
+            if eager_cpu and t > CPU_CHUNK:
+                # on CPU, coarse sub-batches whose intermediates stay in cache (each frame's proposals are
+                # independent of the others in its batch: the same values, tested)
+                parts = [self._coarse(frames[i : i + CPU_CHUNK], fdt, radii) for i in range(0, t, CPU_CHUNK)]
+                coarse = _Coarse(*(None if v[0] is None else torch.cat(v) for v in zip(*parts)))
+            else:
+                coarse = self._coarse(frames, fdt, radii)
+            return self._fine(frames, coarse, fdt)
 
     def radii_for(self, height: int, width: int) -> Tuple[float, float]:
         """``radius_range`` bounded by a frame of ``height`` x ``width`` px: r_max at most half its smaller side.

@@ -170,3 +170,30 @@ def test_map_images_from_concurrent_callers_restores_opencv_threads():
         assert cv2.getNumThreads() == 2
     finally:
         cv2.setNumThreads(before)
+
+
+def test_opencv_per_image_scope_changes_the_thread_count_once_each_way(monkeypatch):
+    cv2 = _backends.cv2()
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(2)
+        calls = []
+        real = cv2.setNumThreads
+        monkeypatch.setattr(cv2, "setNumThreads", lambda n: (calls.append(n), real(n)))
+        seen = []
+        with _backends.opencv_per_image():
+            assert cv2.getNumThreads() == 1
+            for _ in range(3):  # kernels of the scope: no change of OpenCV's count, which stays at one thread
+                _backends.map_images(lambda i: seen.append(cv2.getNumThreads()), 4, threads=2)
+                _backends.map_images(lambda i: seen.append(cv2.getNumThreads()), 2, threads=1)
+        assert calls == [1, 2] and seen == [1] * 18 and cv2.getNumThreads() == 2
+        calls.clear()
+        _backends.map_images(lambda i: None, 4, threads=2)  # outside: to one thread and back
+        assert calls == [1, 2]
+        calls.clear()
+        with pytest.raises(ValueError, match="boom"):
+            with _backends.opencv_per_image():
+                raise ValueError("boom")
+        assert calls == [1, 2] and cv2.getNumThreads() == 2  # restored after an error too
+    finally:
+        cv2.setNumThreads(before)

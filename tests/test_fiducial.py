@@ -217,3 +217,25 @@ def test_cpu_sub_batches_give_the_same_result(clean_run, monkeypatch):
     split = det(frames)
     for a, b in zip(whole, split):
         assert torch.equal(torch.nan_to_num(a, nan=-1.0), torch.nan_to_num(b, nan=-1.0))
+
+
+def test_a_cpu_call_sets_opencv_threads_once_and_gives_them_back(clean_run, monkeypatch):
+    from e2h_torch import _backends
+
+    frames, _ = clean_run
+    cv2 = _backends.cv2()
+    before = cv2.getNumThreads()
+    det = FiducialDetector(RADII)
+    try:
+        cv2.setNumThreads(2)
+        expected = det(frames)
+        calls = []
+        real = cv2.setNumThreads
+        monkeypatch.setattr(cv2, "setNumThreads", lambda n: (calls.append(n), real(n)))
+        got = det(frames)
+        # one change each way per call, whatever the number of OpenCV kernels inside; the user's count after
+        assert calls == [1, 2] and cv2.getNumThreads() == 2
+        for a, b in zip(expected, got):
+            assert torch.equal(torch.nan_to_num(a, nan=-1.0), torch.nan_to_num(b, nan=-1.0))
+    finally:
+        cv2.setNumThreads(before)
