@@ -100,16 +100,19 @@ def padded_points(pts: EdgePoints, n: int) -> Tuple[torch.Tensor, torch.Tensor, 
     return xy, torch.stack([pad(pts.nx), pad(pts.ny)], -1), pad(pts.weight), used.view(n, p)
 
 
-def _inward_cos(normal: torch.Tensor, towards: torch.Tensor) -> torch.Tensor:
-    """(n, P) cosine between the unit gradients ``normal`` (n, P, 2) and ``-towards`` (outward directions)."""
+def _inward_cos(normal: torch.Tensor, towards: torch.Tensor, length: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """(n, P) cosine between the unit gradients ``normal`` (n, P, 2) and ``-towards`` (outward directions);
+    ``length``: ``norm_xy(towards)`` where the caller has it."""
     dot = normal[..., 0] * towards[..., 0] + normal[..., 1] * towards[..., 1]
-    return -dot / norm_xy(towards).clamp_min(1e-9)
+    return -dot / (norm_xy(towards) if length is None else length).clamp_min(1e-9)
 
 
-def _direction_ok(normal: torch.Tensor, towards: torch.Tensor, sign: torch.Tensor) -> torch.Tensor:
+def _direction_ok(normal: torch.Tensor, towards: torch.Tensor, sign: torch.Tensor,
+                  length: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Whether the unit gradients ``normal`` (n, P, 2) lie within COS_TOL of ``-towards`` (bright side inside,
-    ``sign`` > 0), of ``+towards`` (``sign`` < 0) or of either (0); ``sign``: (n, 1)."""
-    cos = _inward_cos(normal, towards)
+    ``sign`` > 0), of ``+towards`` (``sign`` < 0) or of either (0); ``sign``: (n, 1); ``length`` as
+    :func:`_inward_cos`."""
+    cos = _inward_cos(normal, towards, length)
     return torch.where(sign == 0, cos.abs(), cos * sign) >= COS_TOL
 
 
@@ -127,16 +130,17 @@ def _annulus(xy: torch.Tensor, normal: torch.Tensor, used: torch.Tensor, centre:
         lo, hi = radius - spread - margin, radius + spread + margin
     rel = xy - centre
     d = norm_xy(rel)
-    return used & (d >= lo) & (d <= hi) & _direction_ok(normal, rel, sign)
+    return used & (d >= lo) & (d <= hi) & _direction_ok(normal, rel, sign, d)
 
 
-def _conic_values(conic: torch.Tensor, xy: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Sampson distance (n, P) and the conic's gradient (n, P, 2) at points (n, P, 2)."""
+def _conic_values(conic: torch.Tensor, xy: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Sampson distance (n, P), the conic's gradient (n, P, 2) and its length (n, P) at points (n, P, 2)."""
     a, b, c, d, e, f = (v[:, None] for v in conic.unbind(-1))
     x, y = xy[..., 0], xy[..., 1]
     val = a * x * x + b * x * y + c * y * y + d * x + e * y + f
     g = torch.stack([2 * a * x + b * y + d, b * x + 2 * c * y + e], -1)
-    return val / norm_xy(g).clamp_min(1e-12), g
+    length = norm_xy(g)
+    return val / length.clamp_min(1e-12), g, length
 
 
 def perimeter_coverage(params: torch.Tensor, xy: torch.Tensor, mask: torch.Tensor, sectors: int = SECTORS) -> torch.Tensor:
@@ -207,8 +211,8 @@ def fit_ellipses(pts: EdgePoints, origin: torch.Tensor, coarse: torch.Tensor, *,
     mask = _annulus(xy, normal, used, centre, radius, min_axis_ratio, margin, polarity)
     conic = fit_conic(xy, weight, mask, refine_iters=1, robust_px=3.0)  # selects the points of the next round only
     for i, (band, tukey) in enumerate(ROUNDS):
-        dist, grad = _conic_values(conic, xy)
-        mask = used & (dist.abs() <= band) & _direction_ok(normal, grad, polarity)
+        dist, grad, length = _conic_values(conic, xy)
+        mask = used & (dist.abs() <= band) & _direction_ok(normal, grad, polarity, length)
         if i + 1 < len(ROUNDS):
             conic = fit_conic(xy, weight, mask, robust_px=tukey)
     fit = fit_ellipse(xy, weight, mask, robust_px=ROUNDS[-1][1], min_axis_ratio=min_axis_ratio,
