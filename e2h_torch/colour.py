@@ -181,41 +181,39 @@ def evidence_maps(input: torch.Tensor, colours: Sequence[str], thresholds: Seque
         step = max(1, _CPU_CHUNK_PIXELS // (h * w))
         return torch.cat([evidence_maps(input[i : i + step], colours, thresholds, softnesses, min_brightness)
                           for i in range(0, b, step)], dim=0)
-    maps = []
     if input.dtype == torch.uint8:
-        scale = 255.0
         planes = [input[:, i : i + 1] for i in range(3)]
         isum = input.sum(dim=1, keepdim=True, dtype=torch.int16)
 
-        def difference(own: int, other1: int, other2: int) -> torch.Tensor:
-            return planes[own].to(torch.int16).sub_(torch.maximum(planes[other1], planes[other2]))
+        def difference(own: int, others: Tuple[int, int]) -> torch.Tensor:
+            return planes[own].to(torch.int16).sub_(torch.maximum(planes[others[0]], planes[others[1]]))
 
         if (input.device.type == "cpu" and not torch.compiler.is_compiling()
                 and not _records_grad(list(thresholds) + list(softnesses))):
             # row (excess + 255) * 766 + column (sum), in int32 throughout (mixed-dtype in-place ops are slow)
             offset = isum.to(torch.int32).add_(255 * _TABLE_TOTALS)
-            for colour, threshold, softness in zip(colours, thresholds, softnesses):
-                own, others = _COLOUR_CHANNELS[colour]
-                index = difference(own, *others).to(torch.int32).mul_(_TABLE_TOTALS).add_(offset)
-                table = _uint8_table(threshold, softness, min_brightness)
-                maps.append(torch.index_select(table, 0, index.view(-1)).view(index.shape))
-            return maps[0] if len(maps) == 1 else torch.cat(maps, dim=1)
-        # float32 of the exact int16 sums: torch's float arithmetic on an integer operand converts element by
-        # element, several times slower than converting once
-        total = isum.to(torch.float32)
-        lit = _lit(total, scale, min_brightness)
-        denom = total.add_(_CHROMA_EPS * scale)
 
-        def diff_of(own: int, other1: int, other2: int) -> torch.Tensor:
-            return difference(own, other1, other2).to(torch.float32)
+            def one(own: int, others: Tuple[int, int], threshold, softness) -> torch.Tensor:
+                index = difference(own, others).to(torch.int32).mul_(_TABLE_TOTALS).add_(offset)
+                table = _uint8_table(threshold, softness, min_brightness)
+                return torch.index_select(table, 0, index.view(-1)).view(index.shape)
+        else:
+            # float32 of the exact int16 sums: torch's float arithmetic on an integer operand converts element by
+            # element, several times slower than converting once
+            total = isum.to(torch.float32)
+            lit = _lit(total, 255.0, min_brightness)
+            denom = total.add_(_CHROMA_EPS * 255.0)
+
+            def one(own: int, others: Tuple[int, int], threshold, softness) -> torch.Tensor:
+                return _evidence(difference(own, others).to(torch.float32), denom, lit, threshold, softness)
     else:
         total = input.sum(dim=1, keepdim=True)
         denom = total + _CHROMA_EPS
         lit = _lit(total, 1.0, min_brightness)
 
-        def diff_of(own: int, other1: int, other2: int) -> torch.Tensor:
-            return input[:, own : own + 1] - torch.maximum(input[:, other1 : other1 + 1], input[:, other2 : other2 + 1])
-    for colour, threshold, softness in zip(colours, thresholds, softnesses):
-        own, others = _COLOUR_CHANNELS[colour]
-        maps.append(_evidence(diff_of(own, *others), denom, lit, threshold, softness))
+        def one(own: int, others: Tuple[int, int], threshold, softness) -> torch.Tensor:
+            excess = input[:, own : own + 1] - torch.maximum(input[:, others[0] : others[0] + 1],
+                                                             input[:, others[1] : others[1] + 1])
+            return _evidence(excess, denom, lit, threshold, softness)
+    maps = [one(*_COLOUR_CHANNELS[c], t, s) for c, t, s in zip(colours, thresholds, softnesses)]
     return maps[0] if len(maps) == 1 else torch.cat(maps, dim=1)
