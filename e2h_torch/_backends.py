@@ -16,6 +16,7 @@ OpenCV is imported on the first OpenCV kernel call (:func:`cv2`), so that
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import threading
 import types
@@ -204,6 +205,10 @@ def opencv_per_image() -> ContextManager[None]:
     return _CV2_CAP(1)
 
 
+#: ``mapping``: whether this thread is running images of a :func:`map_images` call (a nested call then runs in it).
+_IN_MAP = threading.local()
+
+
 def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None) -> None:
     """Call ``fn(i)`` for ``i in range(n)``: the images of a batch on up to ``threads`` threads.
 
@@ -212,15 +217,24 @@ def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None)
     (OpenCV's own pool is off while the workers run). ``threads`` defaults to
     ``torch.get_num_threads()`` (the user's ``OMP_NUM_THREADS`` /
     ``torch.set_num_threads``); with one thread, one image, or when called
-    from a worker of this pool, the calls run in the calling thread, in order,
-    with OpenCV's pool capped at ``threads``. Of ``w`` workers, worker ``k``
-    takes images ``k, k + w, ...`` (one hand-off per worker: small images
-    cost less in hand-offs than in work). An exception of ``fn`` is raised here after every worker has
-    stopped; a worker stops at its first exception.
+    from inside another call's ``fn``, the calls run in the calling thread, in
+    order, with OpenCV's pool capped at ``threads``. Otherwise the calling
+    thread and ``threads - 1`` pool threads each take the next image that no
+    one has taken until none is left (one hand-off per pool thread: small
+    images cost less in hand-offs than in work), so that a thread sharing its
+    core with another busy thread (a neighbour process's, or an OpenMP thread
+    still spinning after torch's last operation) takes fewer images instead of
+    holding the others up. Each of these threads runs ``fn`` under the
+    caller's autograd mode (grad, inference mode) with one torch thread
+    (``torch.set_num_threads(1)``, the caller's count back afterwards): torch
+    operations in ``fn`` (a filter's tile) then run on the thread that took the
+    image, without waking torch's own pool for each of them. An exception of
+    ``fn`` is raised here after every thread has stopped; after it, no thread
+    takes another image.
     """
     allowed = torch.get_num_threads() if threads is None else threads
     workers = min(n, allowed)
-    if threading.current_thread().name.startswith("e2h-images"):  # inside a worker: capped at 1 already
+    if getattr(_IN_MAP, "mapping", False):  # inside another call's fn: OpenCV is capped at 1 already
         for i in range(n):
             fn(i)
         return
@@ -229,14 +243,36 @@ def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None)
             for i in range(n):
                 fn(i)
         return
+    taken = itertools.count()  # next() on it is atomic under the GIL
+    failed = threading.Event()
+    user_threads = torch.get_num_threads()
+    grad, inference = torch.is_grad_enabled(), torch.is_inference_mode_enabled()
 
-    def run(first: int) -> None:  # images first, first + workers, ...: one hand-off per worker, not per image
-        for i in range(first, n, workers):
-            fn(i)
+    def run() -> None:
+        _IN_MAP.mapping = True
+        torch.set_num_threads(1)  # this thread's torch ops: no OpenMP team of their own
+        try:
+            with torch.inference_mode(inference), torch.set_grad_enabled(grad):  # the caller's autograd mode
+                while not failed.is_set():
+                    i = next(taken)
+                    if i >= n:
+                        return
+                    fn(i)
+        except BaseException:
+            failed.set()
+            raise
+        finally:
+            torch.set_num_threads(user_threads)
+            _IN_MAP.mapping = False
 
     with _CV2_CAP(1):
-        futures = [_pool(workers).submit(run, k) for k in range(workers)]
-        errors = [f.exception() for f in futures]  # waits for all
+        futures = [_pool(workers - 1).submit(run) for _ in range(workers - 1)]
+        errors: List[Optional[BaseException]] = []
+        try:
+            run()
+        except BaseException as e:  # raised below, once the pool threads have stopped
+            errors.append(e)
+        errors += [f.exception() for f in futures]  # waits for all
     for e in errors:
         if e is not None:
             raise e

@@ -27,6 +27,7 @@ median is routed to the input value that was selected).
 from __future__ import annotations
 
 import math
+import threading
 from typing import Callable, List, Optional, Tuple, TypeVar
 
 import numpy as np
@@ -72,9 +73,9 @@ def _tiles(planes: int, height: int, width: int, tile_elements: int) -> Tuple[in
 
 
 def _default_tile_elements(device: torch.device, dtype: torch.dtype) -> int:
-    # CPU: tiles of 1 MiB per buffer, which stay in cache (uint8: 2**20 elements, float32: 2**18); larger uint8
-    # tiles also open fewer parallel regions of the intra-op thread pool, whose threads sleep between regions
-    # under OMP_WAIT_POLICY=PASSIVE (`e2h-torch bench --stages median` times the default).
+    # CPU: 1 MiB per buffer (uint8: 2**20 elements, float32: 2**18), shared among the threads that run the
+    # tiles: each thread's tiles and buffers stay in its cache, and the scratch memory is the same at any
+    # thread count (`e2h-torch bench --stages median` times the default).
     # Accelerators: large tiles (few kernel launches) that still bound the scratch memory.
     return max(1, (1 << 20) // dtype.itemsize) if device.type == "cpu" else 1 << 22
 
@@ -90,7 +91,10 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
             rows) of about this many elements, which bounds the scratch memory
             and keeps it in cache; a tuning knob with no effect on the result.
             Default: 1 MiB per buffer on CPU (2**20 uint8 or 2**18 float32
-            elements), 2**22 elements on other devices.
+            elements), 2**22 elements on other devices. Without autograd on
+            CPU the tiles run on ``torch.get_num_threads()`` threads, each
+            op of a tile on one thread, with tiles of ``tile_elements /
+            threads`` elements (the same scratch memory at any thread count).
 
     Returns:
         (B, C, H, W) tensor of the input's dtype and device; a new tensor (the
@@ -131,6 +135,9 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
 
     n_planes = b * c
     compiling = torch.compiler.is_compiling()
+    differentiable = compiling or (torch.is_grad_enabled() and input.requires_grad)
+    # CPU inference: the tiles on torch.get_num_threads() threads, each a 1 / threads share of the scratch
+    threads = torch.get_num_threads() if input.device.type == "cpu" and not differentiable else 1
     if compiling:
         # Under torch.compile: one tile of plain ops. Inductor fuses the whole
         # selection network into one loop nest (no intermediates in memory),
@@ -139,7 +146,7 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
         # than eager). Same min/max operations on each element: same result.
         per, rows = n_planes, h
     else:
-        per, rows = _tiles(n_planes, h, w + 2 * r, tile_elements)
+        per, rows = _tiles(n_planes, h, w + 2 * r, max(1, tile_elements // threads))
     tiles = [(p0, min(n_planes, p0 + per), y0, min(h, y0 + rows))
              for p0 in range(0, n_planes, per) for y0 in range(0, h, rows)]
 
@@ -147,7 +154,7 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
         p0, p1, y0, y1 = tile
         return [padded[p0:p1, y0 + r + dy : y1 + r + dy, r + dx : r + dx + w] for dy, dx in offsets]
 
-    if compiling or (torch.is_grad_enabled() and input.requires_grad):
+    if differentiable:
         # Differentiable (or compiled) path: plain ops (autograd records them), tiles joined.
         if len(tiles) == 1:
             out = run_program(program, output, views(tiles[0]))
@@ -166,7 +173,11 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
     # element-wise loop, one call per input and tile); the 2r padding columns
     # between rows are computed too (0.3 % at 720p). The last instruction writes
     # the valid columns straight into the output. A tile is a band of rows of a
-    # plane, or several whole planes when they are small (crops).
+    # plane, or several whole planes when they are small (crops). On CPU the
+    # tiles run on the threads of _backends.map_images, each tile's operations
+    # on one thread with that thread's own buffers: one hand-off per thread
+    # instead of a wake-up of torch's thread pool for every operation (its
+    # threads sleep between operations under OMP_WAIT_POLICY=PASSIVE).
     # Integer input: with clamps, one pass for each min(max(.)) pair (exact);
     # float input keeps the plain program (NaN propagation of torch.minimum).
     if not input.dtype.is_floating_point:
@@ -175,14 +186,26 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
     wp = w + 2 * r
     flat = padded.reshape(n_planes, -1)
     shifts = [(dy + r) * wp + dx + r for dy, dx in offsets]
-    pool = torch.empty((n_slots, min(per, n_planes), rows * wp), dtype=input.dtype, device=input.device)
     out = torch.empty_like(planes)
-    for p0, p1, y0, y1 in tiles:
+    scratch = threading.local()
+
+    def tile(i: int) -> None:
+        p0, p1, y0, y1 = tiles[i]
+        pool = getattr(scratch, "pool", None)
+        if pool is None:
+            pool = scratch.pool = torch.empty((n_slots, min(per, n_planes), rows * wp), dtype=input.dtype,
+                                              device=input.device)
         n = (y1 - y0) * wp - 2 * r  # up to the tile's last valid pixel in each plane (a plane's end)
         inputs = [flat[p0:p1, y0 * wp + s : y0 * wp + s + n] for s in shifts]
         bufs = [t[: p1 - p0, :n] for t in pool.unbind(0)]
         run_program(program, output, inputs, bufs, out=out[p0:p1, y0:y1],
                     last=lambda t: t.as_strided((p1 - p0, y1 - y0, w), (t.stride(0), wp, 1)))
+
+    if threads > 1:
+        _backends.map_images(tile, len(tiles), threads)
+    else:
+        for i in range(len(tiles)):
+            tile(i)
     return out.reshape(b, c, h, w)
 
 

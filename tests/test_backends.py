@@ -80,6 +80,44 @@ def test_map_images_calls_each_index_once_and_raises_the_error():
         _backends.map_images(fail, 4, threads=2)
 
 
+def test_map_images_balances_the_images_and_keeps_the_callers_modes():
+    import threading
+
+    # every thread takes the next image left: one thread held up does not hold the others' images up
+    slow = threading.Event()
+    done = []
+
+    def fn(i):
+        if i == 0:
+            slow.wait(5)  # the first image stays on its thread until every other image is done
+        done.append(i)
+        if len(done) == 5:
+            slow.set()
+
+    _backends.map_images(fn, 6, threads=2)
+    assert sorted(done) == list(range(6)) and done[-1] == 0
+    # each thread runs fn with one torch thread, under the caller's grad / inference mode; the caller's
+    # thread count comes back
+    before = torch.get_num_threads()
+    seen = []
+    try:
+        torch.set_num_threads(2)
+        with torch.inference_mode():
+            _backends.map_images(lambda i: seen.append((torch.get_num_threads(), torch.is_inference_mode_enabled(),
+                                                        torch.is_grad_enabled())), 4)
+        assert seen == [(1, True, False)] * 4 and torch.get_num_threads() == 2
+        seen.clear()
+        with torch.no_grad():
+            _backends.map_images(lambda i: seen.append((torch.is_inference_mode_enabled(), torch.is_grad_enabled())),
+                                 4)
+        assert seen == [(False, False)] * 4
+        with pytest.raises(ValueError, match="boom"):
+            _backends.map_images(lambda i: (_ for _ in ()).throw(ValueError("boom")), 4)
+        assert torch.get_num_threads() == 2  # after an error too
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_map_images_follows_the_torch_thread_setting():
     import threading
 

@@ -92,6 +92,25 @@ def test_tiling_does_not_change_result(tile_elements):
     assert torch.equal(hybrid_median_blur(xg, 5, tile_elements=tile_elements).detach(), expected.double())
 
 
+@pytest.mark.parametrize("threads", [1, 2, 3])
+@pytest.mark.parametrize("dtype", [torch.uint8, torch.float32])
+def test_tiles_on_several_threads_match_the_reference(threads, dtype):
+    # CPU inference runs the tiles on torch.get_num_threads() threads (each tile's ops on one thread, with
+    # that thread's own buffers); under inference mode as well, and the caller's thread count comes back
+    x = random_images((2, 3, 23, 29), dtype, seed=5)
+    expected = torch.from_numpy(reference_hybrid_median(x.numpy(), 5))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(threads)
+        for tile_elements in (60, 400, 1 << 30):
+            assert torch.equal(hybrid_median_blur(x, 5, tile_elements=tile_elements), expected)
+            with torch.inference_mode():
+                assert torch.equal(hybrid_median_blur(x, 5, tile_elements=tile_elements), expected)
+            assert torch.get_num_threads() == threads
+    finally:
+        torch.set_num_threads(before)
+
+
 @pytest.mark.parametrize("dtype", [torch.uint8, torch.float32])
 def test_empty_batch(dtype):
     x = torch.zeros(0, 3, 9, 8, dtype=dtype)
