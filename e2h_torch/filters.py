@@ -72,6 +72,10 @@ def _tiles(planes: int, height: int, width: int, tile_elements: int) -> Tuple[in
     return per, rows
 
 
+#: Fewest elements of a tile the inference path splits off for another thread: below, one thread does it all.
+_MIN_SHARED_TILE = 1 << 15
+
+
 def _default_tile_elements(device: torch.device, dtype: torch.dtype) -> int:
     # CPU: 1 MiB per buffer (uint8: 2**20 elements, float32: 2**18), shared among the threads that run the
     # tiles: each thread's tiles and buffers stay in its cache, and the scratch memory is the same at any
@@ -146,7 +150,10 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
         # than eager). Same min/max operations on each element: same result.
         per, rows = n_planes, h
     else:
-        per, rows = _tiles(n_planes, h, w + 2 * r, max(1, tile_elements // threads))
+        tile = max(1, tile_elements // threads)
+        if threads > 1:  # a tile per thread at least, where each holds a parallel operation's worth
+            tile = min(tile, max(_MIN_SHARED_TILE, -(-n_planes * h * (w + 2 * r) // threads)))
+        per, rows = _tiles(n_planes, h, w + 2 * r, tile)
     tiles = [(p0, min(n_planes, p0 + per), y0, min(h, y0 + rows))
              for p0 in range(0, n_planes, per) for y0 in range(0, h, rows)]
 
