@@ -209,7 +209,7 @@ def opencv_per_image() -> ContextManager[None]:
 _IN_MAP = threading.local()
 
 
-def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None) -> None:
+def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None, *, opencv: bool = True) -> None:
     """Call ``fn(i)`` for ``i in range(n)``: the images of a batch on up to ``threads`` threads.
 
     For per-image kernels that release the GIL (OpenCV's): each image runs on
@@ -230,7 +230,9 @@ def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None)
     operations in ``fn`` (a filter's tile) then run on the thread that took the
     image, without waking torch's own pool for each of them. An exception of
     ``fn`` is raised here after every thread has stopped; after it, no thread
-    takes another image.
+    takes another image. ``opencv=False``: ``fn`` runs no OpenCV kernel
+    (torch operations only), and OpenCV's pool is neither imported nor
+    capped.
     """
     allowed = torch.get_num_threads() if threads is None else threads
     workers = min(n, allowed)
@@ -238,8 +240,9 @@ def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None)
         for i in range(n):
             fn(i)
         return
+    cap = _CV2_CAP if opencv else (lambda count: contextlib.nullcontext())
     if workers <= 1:
-        with _CV2_CAP(allowed):
+        with cap(allowed):
             for i in range(n):
                 fn(i)
         return
@@ -265,7 +268,7 @@ def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None)
             torch.set_num_threads(user_threads)
             _IN_MAP.mapping = False
 
-    with _CV2_CAP(1):
+    with cap(1):
         futures = [_pool(workers - 1).submit(run) for _ in range(workers - 1)]
         errors: List[Optional[BaseException]] = []
         try:

@@ -97,8 +97,10 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
             Default: 1 MiB per buffer on CPU (2**20 uint8 or 2**18 float32
             elements), 2**22 elements on other devices. Without autograd on
             CPU the tiles run on ``torch.get_num_threads()`` threads, each
-            op of a tile on one thread, with tiles of ``tile_elements /
-            threads`` elements (the same scratch memory at any thread count).
+            op of a tile on one thread, with tiles of at most ``tile_elements
+            / threads`` elements (the same scratch memory at any thread
+            count), and at least one tile per thread where each holds 2**15
+            elements or more.
 
     Returns:
         (B, C, H, W) tensor of the input's dtype and device; a new tensor (the
@@ -150,10 +152,10 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
         # than eager). Same min/max operations on each element: same result.
         per, rows = n_planes, h
     else:
-        tile = max(1, tile_elements // threads)
+        size = max(1, tile_elements // threads)
         if threads > 1:  # a tile per thread at least, where each holds a parallel operation's worth
-            tile = min(tile, max(_MIN_SHARED_TILE, -(-n_planes * h * (w + 2 * r) // threads)))
-        per, rows = _tiles(n_planes, h, w + 2 * r, tile)
+            size = min(size, max(_MIN_SHARED_TILE, -(-n_planes * h * (w + 2 * r) // threads)))
+        per, rows = _tiles(n_planes, h, w + 2 * r, size)
     tiles = [(p0, min(n_planes, p0 + per), y0, min(h, y0 + rows))
              for p0 in range(0, n_planes, per) for y0 in range(0, h, rows)]
 
@@ -208,8 +210,8 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
         run_program(program, output, inputs, bufs, out=out[p0:p1, y0:y1],
                     last=lambda t: t.as_strided((p1 - p0, y1 - y0, w), (t.stride(0), wp, 1)))
 
-    if threads > 1:
-        _backends.map_images(tile, len(tiles), threads)
+    if threads > 1 and len(tiles) > 1:
+        _backends.map_images(tile, len(tiles), threads, opencv=False)
     else:
         for i in range(len(tiles)):
             tile(i)

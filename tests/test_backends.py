@@ -64,6 +64,15 @@ def test_import_loads_neither_opencv_nor_dynamo():
     assert out.strip() == "[]"
 
 
+def test_the_hybrid_median_on_several_threads_does_not_load_opencv():
+    code = ("import sys, torch, e2h_torch; torch.set_num_threads(2); "
+            "x = torch.randint(0, 255, (2, 3, 200, 300), dtype=torch.uint8); "
+            "y = e2h_torch.hybrid_median_blur(x, 5, tile_elements=20000); "
+            "print(y.shape[0], 'cv2' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["2", "False"]
+
+
 def test_map_images_calls_each_index_once_and_raises_the_error():
     seen = []
     _backends.map_images(seen.append, 7, threads=3)
