@@ -111,6 +111,28 @@ def test_tiles_on_several_threads_match_the_reference(threads, dtype):
         torch.set_num_threads(before)
 
 
+def test_a_crop_sized_batch_is_split_among_the_threads(monkeypatch):
+    # CPU inference: at least a tile per thread once each holds 2**15 elements or more, none below that
+    from e2h_torch import _backends
+
+    calls = []
+    real = _backends.map_images
+    monkeypatch.setattr(_backends, "map_images", lambda fn, n, threads=None, **kw: (calls.append((n, threads)),
+                                                                                    real(fn, n, threads, **kw))[1])
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        x = random_images((16, 3, 84, 84), torch.uint8, seed=7)  # the detector's crops: 0.3 M elements
+        y = hybrid_median_blur(x, 5)
+        assert len(calls) == 1 and calls[0][0] >= 2 and calls[0][1] == 2
+        assert torch.equal(y, hybrid_median_blur(x, 5, tile_elements=1000))
+        calls.clear()
+        hybrid_median_blur(random_images((1, 1, 40, 40), torch.uint8), 5)  # 2 K elements: one tile, one thread
+        assert calls == []
+    finally:
+        torch.set_num_threads(before)
+
+
 @pytest.mark.parametrize("dtype", [torch.uint8, torch.float32])
 def test_empty_batch(dtype):
     x = torch.zeros(0, 3, 9, 8, dtype=dtype)
