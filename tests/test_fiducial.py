@@ -219,6 +219,28 @@ def test_cpu_sub_batches_give_the_same_result(clean_run, monkeypatch):
         assert torch.equal(torch.nan_to_num(a, nan=-1.0), torch.nan_to_num(b, nan=-1.0))
 
 
+@pytest.mark.parametrize("inference", [True, False])
+@pytest.mark.parametrize("threads", [2, 3])
+def test_a_cpu_call_gives_the_same_result_on_any_number_of_torch_threads(clean_run, threads, inference):
+    # the hybrid median's tiles and the OpenCV kernels run on the torch threads (one torch thread each inside
+    # them, under the caller's autograd mode); the result does not depend on how many, and the caller's count
+    # comes back
+    frames, _ = clean_run
+    det = FiducialDetector(RADII)
+    before = torch.get_num_threads()
+    try:
+        results = []
+        for n in (1, threads):
+            torch.set_num_threads(n)
+            with torch.inference_mode(inference):
+                results.append(det(frames))
+            assert torch.get_num_threads() == n
+        for a, b in zip(*results):
+            assert torch.equal(torch.nan_to_num(a, nan=-1.0), torch.nan_to_num(b, nan=-1.0))
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_a_cpu_call_sets_opencv_threads_once_and_gives_them_back(clean_run, monkeypatch):
     from e2h_torch import _backends
 
