@@ -28,8 +28,8 @@ import torch
 
 from ._checks import check_choice
 
-__all__ = ["BACKENDS", "cv2", "empty_cpu", "get_kernel", "map_images", "opencv_per_image", "opencv_unusable_reason",
-           "register_kernel", "register_opencv_rule", "registered", "resolve"]
+__all__ = ["BACKENDS", "cv2", "empty_cpu", "get_kernel", "map_images", "one_torch_thread", "opencv_per_image",
+           "opencv_unusable_reason", "register_kernel", "register_opencv_rule", "registered", "resolve"]
 
 #: The backend names every dispatched op accepts.
 BACKENDS = ("auto", "torch", "opencv")
@@ -203,6 +203,30 @@ def opencv_per_image() -> ContextManager[None]:
     the calling thread inside the scope are single-threaded. The user's setting comes back on exit.
     """
     return _CV2_CAP(1)
+
+
+@contextlib.contextmanager
+def one_torch_thread(x: torch.Tensor) -> Iterator[None]:
+    """A scope in which the calling thread's torch operations run on one thread when ``x`` is a CPU tensor: for
+    work made of many operations on small tensors (the fine stage's fits on a few thousand points).
+
+    ATen splits some operations over its threads from a few thousand
+    elements (the float unary kernels that call MKL's VML, ``sqrt`` and
+    ``log``, from 2048; LAPACK solves), and under ``OMP_WAIT_POLICY=PASSIVE``
+    (the default e2h_torch sets) each such split wakes a sleeping thread,
+    which costs more than it saves on these sizes. The caller's
+    ``torch.get_num_threads()`` comes back on exit, after an error too; on
+    other devices, or with one thread already, nothing changes.
+    """
+    count = torch.get_num_threads()
+    if x.device.type != "cpu" or count == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(count)
 
 
 #: ``mapping``: whether this thread is running images of a :func:`map_images` call (a nested call then runs in it).

@@ -42,6 +42,7 @@ from typing import Callable, NamedTuple, Optional, Tuple
 import torch
 from torch.profiler import record_function
 
+from . import _backends
 from ._hough_refine import crop_edge_points, crops, fit_in_crops, to_full_resolution
 from ._hough_search import SIGNS
 from ._hough_vote import EdgePoints, norm_xy
@@ -326,10 +327,11 @@ def locate_ellipses_in_crops(images: torch.Tensor, owner: torch.Tensor, coarse: 
     with record_function("e2h.fine.edge_points"):
         pts = crop_edge_points(image, low, high, sigma, backend)
     window = (max(0.5, float(coarse[:, 2].detach().min()) - margin), r_hi + margin)
-    with record_function("e2h.fine.circle_fit"):
-        circ, _, circ_ok = fit_in_crops(pts, size, origin, coarse, window, margin, sigma, polarity)
     start = coarse if start is None else start
-    with record_function("e2h.fine.ellipse_fit"):
-        return fit_ellipses(pts, origin, start, sign=SIGNS[polarity][1], margin=margin, sigma=sigma,
-                            min_axis_ratio=min_axis_ratio, max_rms_px=max_rms_px,
-                            max_centre_se_px=max_centre_se_px, min_arc=min_arc, circles=(circ, circ_ok))
+    with _backends.one_torch_thread(coarse):  # the fits: many operations on a few thousand points
+        with record_function("e2h.fine.circle_fit"):
+            circ, _, circ_ok = fit_in_crops(pts, size, origin, coarse, window, margin, sigma, polarity)
+        with record_function("e2h.fine.ellipse_fit"):
+            return fit_ellipses(pts, origin, start, sign=SIGNS[polarity][1], margin=margin, sigma=sigma,
+                                min_axis_ratio=min_axis_ratio, max_rms_px=max_rms_px,
+                                max_centre_se_px=max_centre_se_px, min_arc=min_arc, circles=(circ, circ_ok))

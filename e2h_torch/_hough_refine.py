@@ -115,7 +115,8 @@ def refine_in_crops(crop: torch.Tensor, origin: torch.Tensor, coarse: torch.Tens
         ``crop`` (and ``coarse`` where not accepted).
     """
     pts = crop_edge_points(crop, low, high, sigma, backend)
-    return fit_in_crops(pts, crop.shape[-1], origin, coarse, window, margin, sigma, polarity)
+    with _backends.one_torch_thread(coarse):  # the fit: many operations on a few thousand points
+        return fit_in_crops(pts, crop.shape[-1], origin, coarse, window, margin, sigma, polarity)
 
 
 def crop_edge_points(crop: torch.Tensor, low: float, high: float, sigma: float, backend: str = "torch") -> EdgePoints:

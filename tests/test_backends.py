@@ -127,6 +127,23 @@ def test_map_images_balances_the_images_and_keeps_the_callers_modes():
         torch.set_num_threads(before)
 
 
+def test_one_torch_thread_scope_gives_the_count_back():
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        with _backends.one_torch_thread(torch.zeros(3)):
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+        with pytest.raises(ValueError, match="inside"):
+            with _backends.one_torch_thread(torch.zeros(3)):
+                raise ValueError("inside")
+        assert torch.get_num_threads() == 2  # after an error too
+        with _backends.one_torch_thread(torch.zeros(3, device="meta")):  # not a CPU tensor: unchanged
+            assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_map_images_follows_the_torch_thread_setting():
     import threading
 
