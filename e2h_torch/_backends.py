@@ -222,6 +222,14 @@ def one_torch_thread(x: torch.Tensor) -> Iterator[None]:
     if x.device.type != "cpu" or count == 1:
         yield
         return
+    with _one_thread_then(count):
+        yield
+
+
+@contextlib.contextmanager
+def _one_thread_then(count: int) -> Iterator[None]:
+    """``torch.set_num_threads(1)`` for the calling thread within the scope, ``count`` on exit (after an error
+    too)."""
     torch.set_num_threads(1)
     try:
         yield
@@ -277,9 +285,9 @@ def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None,
 
     def run() -> None:
         _IN_MAP.mapping = True
-        torch.set_num_threads(1)  # this thread's torch ops: no OpenMP team of their own
         try:
-            with torch.inference_mode(inference), torch.set_grad_enabled(grad):  # the caller's autograd mode
+            # this thread's torch ops on one thread (no OpenMP team of their own), under the caller's autograd mode
+            with _one_thread_then(user_threads), torch.inference_mode(inference), torch.set_grad_enabled(grad):
                 while not failed.is_set():
                     i = next(taken)
                     if i >= n:
@@ -289,7 +297,6 @@ def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None,
             failed.set()
             raise
         finally:
-            torch.set_num_threads(user_threads)
             _IN_MAP.mapping = False
 
     with cap(1):
