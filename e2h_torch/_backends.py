@@ -16,6 +16,7 @@ OpenCV is imported on the first OpenCV kernel call (:func:`cv2`), so that
 from __future__ import annotations
 
 import contextlib
+import functools
 import itertools
 import os
 import threading
@@ -264,8 +265,25 @@ def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None,
     ``fn`` is raised here after every thread has stopped; after it, no thread
     takes another image. ``opencv=False``: ``fn`` runs no OpenCV kernel
     (torch operations only), and OpenCV's pool is neither imported nor
-    capped.
+    capped. ``torch.compile`` does not trace into it: its threads and its
+    ``fn`` (host-side NumPy and OpenCV work on CPU arrays) run as written, and
+    the compiled caller has a graph break here.
     """
+    if torch.compiler.is_compiling():
+        _untraced_map_images()(fn, n, threads, opencv=opencv)
+        return
+    _map_images(fn, n, threads, opencv=opencv)
+
+
+@functools.lru_cache(maxsize=None)
+def _untraced_map_images() -> Callable[..., None]:
+    """:func:`_map_images` behind ``torch.compiler.disable``, made on the first compiled call (the decorator
+    imports ``torch._dynamo``, about a second, which eager use never pays)."""
+    return torch.compiler.disable(_map_images)
+
+
+def _map_images(fn: Callable[[int], None], n: int, threads: Optional[int], *, opencv: bool) -> None:
+    """:func:`map_images`' work, outside ``torch.compile``."""
     allowed = torch.get_num_threads() if threads is None else threads
     workers = min(n, allowed)
     if getattr(_IN_MAP, "mapping", False):  # inside another call's fn: OpenCV is capped at 1 already
