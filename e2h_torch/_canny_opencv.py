@@ -181,7 +181,7 @@ def _edges_and_values(edges: np.ndarray, out: np.ndarray, sx: np.ndarray, sy: np
     a += b
     np.sqrt(a, out=a)
     a *= scale
-    out.reshape(-1).put(idx, a)
+    out.reshape(-1)[idx] = a  # index assignment: faster than ndarray.put for these sizes
 
 
 def _grey(input: torch.Tensor) -> torch.Tensor:
