@@ -100,6 +100,26 @@ def test_canny_compiled_equals_eager(dtype, hyst):
     assert torch.equal(edges_c, edges_e)
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+def test_opencv_kernels_run_eager_inside_compiled_code(threads):
+    """A compiled caller of an OpenCV / NumPy kernel (area_downsample by 3: NumPy uint16 row sums on CPU planes)
+    gets the eager result on 1 and 2 threads: dynamo does not trace into ``map_images`` (a graph break), whose
+    NumPy code it would run as torch operations (uint16 addition is not implemented there)."""
+    from e2h_torch.filters import area_downsample
+
+    x = torch.randint(0, 256, (3, 3, 36, 48), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        eager = area_downsample(x, 3)
+        torch._dynamo.reset()
+        compiled = torch.compile(lambda a: area_downsample(a, 3) + 0, backend="eager", dynamic=False)(x)
+    finally:
+        torch.set_num_threads(old)
+        torch._dynamo.reset()
+    assert torch.equal(compiled, eager)
+
+
 def test_detector_compiled_equals_eager():
     """Dynamo capture (with its graph breaks) of the whole detector gives the eager result.
 
