@@ -228,14 +228,56 @@ def one_torch_thread(x: torch.Tensor) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def _one_thread_then(count: int) -> Iterator[None]:
-    """``torch.set_num_threads(1)`` for the calling thread within the scope, ``count`` on exit (after an error
-    too)."""
-    torch.set_num_threads(1)
+def _one_thread_then(count: int, inside: int = 1) -> Iterator[None]:
+    """``torch.set_num_threads(inside)`` for the calling thread within the scope, ``count`` on exit (after an
+    error too)."""
+    torch.set_num_threads(inside)
     try:
         yield
     finally:
         torch.set_num_threads(count)
+
+
+#: ``width``: the threads of :func:`map_images` and of the hybrid median's tiles within :func:`threads_for_pixels`.
+_CALL = threading.local()
+
+
+def user_threads() -> int:
+    """The threads :func:`map_images` and the hybrid median's tiles use: the user's torch thread count
+    (``OMP_NUM_THREADS`` / ``torch.set_num_threads``), or fewer within :func:`threads_for_pixels`."""
+    return getattr(_CALL, "width", 0) or torch.get_num_threads()
+
+
+@contextlib.contextmanager
+def threads_for_pixels(x: torch.Tensor, torch_pixels: int, image_pixels: int) -> Iterator[None]:
+    """A scope that gives the work on the CPU images ``x`` (B, C, H, W) threads by its size: its torch
+    operations one thread per ``torch_pixels`` pixels of ``x``, :func:`map_images` and the hybrid median's
+    tiles one per ``image_pixels`` (each at least one and at most the user's ``torch.get_num_threads()``).
+
+    Each thread costs a wake-up per use: under ``OMP_WAIT_POLICY=PASSIVE``
+    (the default e2h_torch sets) every operation that ATen splits over its
+    threads wakes the sleeping ones, and each :func:`map_images` call hands
+    work to its pool threads. On a few frames, a call's hundreds of such
+    operations cost more in wake-ups than the splits save. The caller's
+    ``torch.get_num_threads()`` comes back on exit, after an error too.
+    Nothing changes on other devices, or inside another such scope.
+    """
+    user = torch.get_num_threads()
+    pixels = x.shape[0] * x.shape[-2] * x.shape[-1]
+
+    def share(per: int) -> int:
+        return max(1, min(user, pixels // max(1, per)))
+
+    count, width = share(torch_pixels), share(image_pixels)
+    if x.device.type != "cpu" or (count == user and width == user) or getattr(_CALL, "width", 0):
+        yield
+        return
+    _CALL.width = width
+    try:
+        with _one_thread_then(user, count):
+            yield
+    finally:
+        _CALL.width = 0
 
 
 #: ``mapping``: whether this thread is running images of a :func:`map_images` call (a nested call then runs in it).
@@ -284,7 +326,7 @@ def _untraced_map_images() -> Callable[..., None]:
 
 def _map_images(fn: Callable[[int], None], n: int, threads: Optional[int], *, opencv: bool) -> None:
     """:func:`map_images`' work, outside ``torch.compile``."""
-    allowed = torch.get_num_threads() if threads is None else threads
+    allowed = user_threads() if threads is None else threads
     workers = min(n, allowed)
     if getattr(_IN_MAP, "mapping", False):  # inside another call's fn: OpenCV is capped at 1 already
         for i in range(n):
@@ -298,14 +340,14 @@ def _map_images(fn: Callable[[int], None], n: int, threads: Optional[int], *, op
         return
     taken = itertools.count()  # next() on it is atomic under the GIL
     failed = threading.Event()
-    user_threads = torch.get_num_threads()
+    caller_threads = torch.get_num_threads()
     grad, inference = torch.is_grad_enabled(), torch.is_inference_mode_enabled()
 
     def run() -> None:
         _IN_MAP.mapping = True
         try:
             # this thread's torch ops on one thread (no OpenMP team of their own), under the caller's autograd mode
-            with _one_thread_then(user_threads), torch.inference_mode(inference), torch.set_grad_enabled(grad):
+            with _one_thread_then(caller_threads), torch.inference_mode(inference), torch.set_grad_enabled(grad):
                 while not failed.is_set():
                     i = next(taken)
                     if i >= n:

@@ -67,6 +67,11 @@ ELLIPSE_PROPOSAL = 0.7
 #: whole-frame intermediates then stay in cache. The fine stage runs once on the crops
 #: of the whole batch (its cost is mostly per operation, not per crop).
 CPU_CHUNK = 8
+#: On CPU, a call's torch operations run on one thread per this many pixels of its frames (four 720p frames),
+#: and its per-image kernels and hybrid median tiles on one thread per CPU_PIXELS_PER_IMAGE_THREAD (one 720p
+#: frame); at most the user's count (``_backends.threads_for_pixels``).
+CPU_PIXELS_PER_TORCH_THREAD = 4 * 1280 * 720
+CPU_PIXELS_PER_IMAGE_THREAD = 1280 * 720
 
 
 class _Coarse(NamedTuple):
@@ -277,9 +282,15 @@ class FiducialDetector(nn.Module):
         if frames.is_floating_point() and frames.dtype != fdt:
             frames = frames.to(fdt)
         eager_cpu = dev.type == "cpu" and not torch.compiler.is_compiling()
-        # on CPU, OpenCV's pool at one thread for the whole call: its kernels run one image per worker
-        # (_backends.map_images), and each change of its thread count restarts its threads
-        with _backends.opencv_per_image() if eager_cpu else contextlib.nullcontext():
+        # on CPU, OpenCV's pool at one thread for the whole call (its kernels run one image per worker of
+        # _backends.map_images, and each change of its thread count restarts its threads), and threads by the
+        # frames' size
+        scope = contextlib.ExitStack()
+        if eager_cpu:
+            scope.enter_context(_backends.opencv_per_image())
+            scope.enter_context(_backends.threads_for_pixels(frames, CPU_PIXELS_PER_TORCH_THREAD,
+                                                             CPU_PIXELS_PER_IMAGE_THREAD))
+        with scope:
             if eager_cpu and t > CPU_CHUNK:
                 # on CPU, coarse sub-batches whose intermediates stay in cache (each frame's proposals are
                 # independent of the others in its batch: the same values, tested)

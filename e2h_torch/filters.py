@@ -142,8 +142,8 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
     n_planes = b * c
     compiling = torch.compiler.is_compiling()
     differentiable = compiling or (torch.is_grad_enabled() and input.requires_grad)
-    # CPU inference: the tiles on torch.get_num_threads() threads, each a 1 / threads share of the scratch
-    threads = torch.get_num_threads() if input.device.type == "cpu" and not differentiable else 1
+    # CPU inference: the tiles on the user's torch threads, each a 1 / threads share of the scratch
+    threads = _backends.user_threads() if input.device.type == "cpu" and not differentiable else 1
     if compiling:
         # Under torch.compile: one tile of plain ops. Inductor fuses the whole
         # selection network into one loop nest (no intermediates in memory),

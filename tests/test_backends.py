@@ -64,6 +64,16 @@ def test_import_loads_neither_opencv_nor_dynamo():
     assert out.strip() == "[]"
 
 
+def test_eager_opencv_kernels_do_not_load_dynamo():
+    """map_images keeps torch.compile out of its threads without importing torch._dynamo in eager use (about a
+    second of start-up): the untraced wrapper is made on the first compiled call only."""
+    code = ("import sys, torch, e2h_torch; from e2h_torch.filters import area_downsample; "
+            "area_downsample(torch.zeros(2, 3, 9, 9, dtype=torch.uint8), 3); "
+            "print(sorted(m for m in ('cv2', 'torch._dynamo') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "['cv2']"
+
+
 def test_the_hybrid_median_on_several_threads_does_not_load_opencv():
     code = ("import sys, torch, e2h_torch; torch.set_num_threads(2); "
             "x = torch.randint(0, 255, (2, 3, 200, 300), dtype=torch.uint8); "
@@ -140,6 +150,34 @@ def test_one_torch_thread_scope_gives_the_count_back():
         assert torch.get_num_threads() == 2  # after an error too
         with _backends.one_torch_thread(torch.zeros(3, device="meta")):  # not a CPU tensor: unchanged
             assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_threads_for_pixels_gives_threads_by_size_and_the_count_back():
+    import threading
+
+    before = torch.get_num_threads()
+    x = torch.zeros(3, 3, 10, 10)  # 300 pixels
+    try:
+        torch.set_num_threads(4)
+        with _backends.threads_for_pixels(x, 200, 100):  # torch: 300 // 200, images: 300 // 100
+            assert torch.get_num_threads() == 1 and _backends.user_threads() == 3
+            names = set()
+            _backends.map_images(lambda i: names.add(threading.current_thread().name), 12)
+            assert 1 <= len(names) <= 3
+            with _backends.threads_for_pixels(x, 1000, 1000):  # inside another scope: unchanged
+                assert torch.get_num_threads() == 1 and _backends.user_threads() == 3
+        assert torch.get_num_threads() == 4 and _backends.user_threads() == 4
+        with _backends.threads_for_pixels(x, 1, 1):  # every thread has its share: unchanged
+            assert torch.get_num_threads() == 4 and _backends.user_threads() == 4
+        with pytest.raises(ValueError, match="inside"):
+            with _backends.threads_for_pixels(x, 1000, 1000):
+                assert torch.get_num_threads() == 1 and _backends.user_threads() == 1
+                raise ValueError("inside")
+        assert torch.get_num_threads() == 4 and _backends.user_threads() == 4  # after an error too
+        with _backends.threads_for_pixels(torch.zeros(3, 3, 10, 10, device="meta"), 1000, 1000):  # not CPU
+            assert torch.get_num_threads() == 4 and _backends.user_threads() == 4
     finally:
         torch.set_num_threads(before)
 

@@ -219,12 +219,19 @@ def test_cpu_sub_batches_give_the_same_result(clean_run, monkeypatch):
         assert torch.equal(torch.nan_to_num(a, nan=-1.0), torch.nan_to_num(b, nan=-1.0))
 
 
+@pytest.mark.parametrize("by_size", [False, True])
 @pytest.mark.parametrize("inference", [True, False])
 @pytest.mark.parametrize("threads", [2, 3])
-def test_a_cpu_call_gives_the_same_result_on_any_number_of_torch_threads(clean_run, threads, inference):
+def test_a_cpu_call_gives_the_same_result_on_any_number_of_torch_threads(clean_run, threads, inference, by_size,
+                                                                          monkeypatch):
     # the hybrid median's tiles and the OpenCV kernels run on the torch threads (one torch thread each inside
     # them, under the caller's autograd mode); the result does not depend on how many, and the caller's count
-    # comes back
+    # comes back. by_size: the threads the frames' size gives (these small frames: one); else every thread
+    import e2h_torch.fiducial as fid
+
+    if not by_size:
+        monkeypatch.setattr(fid, "CPU_PIXELS_PER_TORCH_THREAD", 1)
+        monkeypatch.setattr(fid, "CPU_PIXELS_PER_IMAGE_THREAD", 1)
     frames, _ = clean_run
     det = FiducialDetector(RADII)
     before = torch.get_num_threads()
