@@ -223,14 +223,14 @@ def one_torch_thread(x: torch.Tensor) -> Iterator[None]:
     if x.device.type != "cpu" or count == 1:
         yield
         return
-    with _one_thread_then(count):
+    with _torch_threads_then(count):
         yield
 
 
 @contextlib.contextmanager
-def _one_thread_then(count: int, inside: int = 1) -> Iterator[None]:
-    """``torch.set_num_threads(inside)`` for the calling thread within the scope, ``count`` on exit (after an
-    error too)."""
+def _torch_threads_then(count: int, inside: int = 1) -> Iterator[None]:
+    """``torch.set_num_threads(inside)`` (default one thread) for the calling thread within the scope, ``count``
+    on exit (after an error too)."""
     torch.set_num_threads(inside)
     try:
         yield
@@ -274,7 +274,7 @@ def threads_for_pixels(x: torch.Tensor, torch_pixels: int, image_pixels: int) ->
         return
     _CALL.width = width
     try:
-        with _one_thread_then(user, count):
+        with _torch_threads_then(user, count):
             yield
     finally:
         _CALL.width = 0
@@ -347,7 +347,7 @@ def _map_images(fn: Callable[[int], None], n: int, threads: Optional[int], *, op
         _IN_MAP.mapping = True
         try:
             # this thread's torch ops on one thread (no OpenMP team of their own), under the caller's autograd mode
-            with _one_thread_then(caller_threads), torch.inference_mode(inference), torch.set_grad_enabled(grad):
+            with _torch_threads_then(caller_threads), torch.inference_mode(inference), torch.set_grad_enabled(grad):
                 while not failed.is_set():
                     i = next(taken)
                     if i >= n:
