@@ -248,6 +248,38 @@ def test_a_cpu_call_gives_the_same_result_on_any_number_of_torch_threads(clean_r
         torch.set_num_threads(before)
 
 
+def test_a_cpu_call_gives_threads_by_the_frames_size(clean_run, monkeypatch):
+    # inside the call: torch operations one thread per CPU_PIXELS_PER_TORCH_THREAD pixels, the per-image work one
+    # per CPU_PIXELS_PER_IMAGE_THREAD, at most the user's count; the user's count after it
+    import e2h_torch.fiducial as fid
+    from e2h_torch import _backends
+
+    frames, _ = clean_run
+    pixels = frames.shape[0] * frames.shape[-2] * frames.shape[-1]
+    seen = []
+    real = fid.hybrid_median_blur
+
+    def spy(x, k):
+        seen.append((torch.get_num_threads(), _backends.user_threads()))
+        return real(x, k)
+
+    monkeypatch.setattr(fid, "hybrid_median_blur", spy)
+    det = FiducialDetector(RADII)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(3)
+        for per_torch, per_image, expected in [(pixels, pixels // 2, (1, 2)), (1, 1, (3, 3)),
+                                               (2 * pixels, 4 * pixels, (1, 1))]:
+            monkeypatch.setattr(fid, "CPU_PIXELS_PER_TORCH_THREAD", per_torch)
+            monkeypatch.setattr(fid, "CPU_PIXELS_PER_IMAGE_THREAD", per_image)
+            seen.clear()
+            det(frames)
+            assert seen and set(seen) == {expected}
+            assert torch.get_num_threads() == 3 and _backends.user_threads() == 3
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_a_cpu_call_sets_opencv_threads_once_and_gives_them_back(clean_run, monkeypatch):
     from e2h_torch import _backends
 
