@@ -30,7 +30,8 @@ import torch
 from ._checks import check_choice
 
 __all__ = ["BACKENDS", "cv2", "empty_cpu", "get_kernel", "map_images", "one_torch_thread", "opencv_per_image",
-           "opencv_unusable_reason", "register_kernel", "register_opencv_rule", "registered", "resolve"]
+           "opencv_unusable_reason", "register_kernel", "register_opencv_rule", "registered", "resolve",
+           "threads_for_pixels", "user_threads"]
 
 #: The backend names every dispatched op accepts.
 BACKENDS = ("auto", "torch", "opencv")
@@ -290,8 +291,8 @@ def map_images(fn: Callable[[int], None], n: int, threads: Optional[int] = None,
     For per-image kernels that release the GIL (OpenCV's): each image runs on
     one thread, so a batch keeps every core busy without nested thread pools
     (OpenCV's own pool is off while the workers run). ``threads`` defaults to
-    ``torch.get_num_threads()`` (the user's ``OMP_NUM_THREADS`` /
-    ``torch.set_num_threads``); with one thread, one image, or when called
+    :func:`user_threads` (the user's ``OMP_NUM_THREADS`` /
+    ``torch.set_num_threads``, fewer within :func:`threads_for_pixels`); with one thread, one image, or when called
     from inside another call's ``fn``, the calls run in the calling thread, in
     order, with OpenCV's pool capped at ``threads``. Otherwise the calling
     thread and ``threads - 1`` pool threads each take the next image that no
