@@ -124,9 +124,10 @@ def sobel_canny(g: np.ndarray, taps: Optional[np.ndarray], scale: float, q: floa
     return cv2.Canny(dx, dy, low_c, high_c, edges=edges, L2gradient=True)
 
 
-def _canny_u8(g: np.ndarray, low_c: float, high_c: float, mag: np.ndarray,
+def _canny_u8(g: np.ndarray, low_c: float, high_c: float, mag: Optional[np.ndarray],
               edges: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """Edges and edge magnitudes of one (H, W) uint8 image without smoothing, into ``edges`` and ``mag``.
+    """Edges and edge magnitudes of one (H, W) uint8 image without smoothing, into ``edges`` and ``mag`` (None:
+    the edges only).
 
     ``cv2.Sobel``'s int16 sums of 0..255 (exact) and ``cv2.Canny`` of them
     (what ``cv2.Canny`` computes from the image itself); the magnitude is
@@ -162,13 +163,16 @@ def nonzero_flat(mask: np.ndarray) -> np.ndarray:
     return words[inside >> 3] * 8 + (inside & 7)
 
 
-def _edges_and_values(edges: np.ndarray, out: np.ndarray, sx: np.ndarray, sy: np.ndarray,
+def _edges_and_values(edges: np.ndarray, out: Optional[np.ndarray], sx: np.ndarray, sy: np.ndarray,
                       scale: np.float32) -> None:
     """``cv2.Canny``'s (H, W) ``edges`` (0 / 255) made 0 / 1 in place, and ``out = scale * sqrt(sx^2 + sy^2)``
     at the edge pixels, 0 elsewhere, in float32 (``out`` is overwritten: zeroed here, after ``cv2.Canny``, so
-    that it is in cache for the values).
+    that it is in cache for the values; None: the edges only).
     """
     cv2 = _backends.cv2()
+    if out is None:
+        cv2.bitwise_and(edges, 1, dst=edges)
+        return
     idx = nonzero_flat(edges)
     cv2.bitwise_and(edges, 1, dst=edges)
     out.fill(0.0)
@@ -193,9 +197,10 @@ def _grey(input: torch.Tensor) -> torch.Tensor:
 
 @_backends.register_kernel("edge_features", "opencv")
 def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: float, relative: bool,
-                         hysteresis: bool, gradients: bool):
+                         hysteresis: bool, gradients: bool, magnitude: bool = True):
     """``(magnitude, edges, gx, gy)`` of finite (B, C, H, W) uint8 / float32 CPU ``input`` (B >= 1), as the
-    torch kernel's (``gx``, ``gy`` None unless ``gradients``); ``relative`` must be False."""
+    torch kernel's (``gx``, ``gy`` None unless ``gradients``, ``magnitude`` None unless ``magnitude``: the
+    dense float32 output and its values cost about as much again as the edges); ``relative`` must be False."""
     grey = _grey(input.detach())
     b, _, h, w = grey.shape
     g = grey.reshape(b, h, w).contiguous().numpy()
@@ -203,11 +208,13 @@ def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: fl
         high = low  # every candidate is strong: the edges are the candidates
     # zeroed image by image in the workers (in parallel, while in cache, see _edges_and_values), not as a whole
     # batch on one thread first
-    magnitude = _backends.empty_cpu((b, 1, h, w), torch.float32)
+    mag = _backends.empty_cpu((b, 1, h, w), torch.float32) if magnitude else None
     edges = _backends.empty_cpu((b, 1, h, w), torch.bool)
-    mag_np, edges_np = magnitude.numpy()[:, 0], edges.numpy()[:, 0].view(np.uint8)
+    mag_np = None if mag is None else mag.numpy()[:, 0]
+    edges_np = edges.numpy()[:, 0].view(np.uint8)
     gx = gy = None
     if grey.dtype == torch.uint8 and sigma == 0:
+        cv2 = _backends.cv2()
         # exact integer Sobel sums of 0..255: thresholds low * 8 * 255, derivatives sum / (8 * 255)
         if gradients:
             gx = _backends.empty_cpu((b, 1, h, w), torch.float32)
@@ -215,13 +222,21 @@ def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: fl
             gx_np, gy_np = gx.numpy()[:, 0], gy.numpy()[:, 0]
 
         def exact(i: int) -> None:
-            dx, dy = _canny_u8(g[i], low / _U8_SCALE, high / _U8_SCALE, mag_np[i], edges_np[i])
+            if mag_np is None and gx is None and cv2.getNumThreads() > 1:
+                # the edges alone, with OpenCV's own threads (one image, or threads to spare): cv2.Canny of the
+                # image, the same edges as of its Sobel sums; OpenCV's parallel Canny then takes 0.8-0.9 of
+                # their time. On one thread OpenCV runs IPP's Canny, 2-3 x slower than the pair.
+                cv2.bitwise_and(cv2.Canny(g[i], low / _U8_SCALE, high / _U8_SCALE, edges=edges_np[i],
+                                          L2gradient=True), 1, dst=edges_np[i])
+                return
+            dx, dy = _canny_u8(g[i], low / _U8_SCALE, high / _U8_SCALE, None if mag_np is None else mag_np[i],
+                               edges_np[i])
             if gx is not None:  # NumPy: one thread per image, no nested thread pool
                 np.multiply(dx, np.float32(_U8_SCALE), out=gx_np[i], dtype=np.float32)
                 np.multiply(dy, np.float32(_U8_SCALE), out=gy_np[i], dtype=np.float32)
 
         _backends.map_images(exact, b)
-        return magnitude, edges, gx, gy
+        return mag, edges, gx, gy
     q = gradient_scale(grey, low, high)
     taps = as_taps(gaussian_taps(sigma) if sigma > 0 else None)
     scale = 1.0 / 255.0 if grey.dtype == torch.uint8 else 1.0
@@ -234,13 +249,13 @@ def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: fl
         ax = np.empty((h, w), np.float32) if sx is None else sx[i]
         ay = np.empty((h, w), np.float32) if sy is None else sy[i]
         e = sobel_canny(g[i], taps, scale, q, 8.0 * low * q, 8.0 * high * q, ax, ay, edges_np[i])
-        _edges_and_values(e, mag_np[i], ax, ay, np.float32(0.125))
+        _edges_and_values(e, None if mag_np is None else mag_np[i], ax, ay, np.float32(0.125))
 
     _backends.map_images(smoothed, b)
     if sx is not None and sy is not None:
         gx = torch.from_numpy(sx).mul_(0.125).view(b, 1, h, w)
         gy = torch.from_numpy(sy).mul_(0.125).view(b, 1, h, w)
-    return magnitude, edges, gx, gy
+    return mag, edges, gx, gy
 
 
 def as_taps(taps: Optional[List[float]]) -> Optional[np.ndarray]:

@@ -214,6 +214,9 @@ def canny_cases(frames: np.ndarray, device: torch.device) -> List[Case]:
     cases = [
         # the default backend "auto": OpenCV's kernels on CPU, the torch kernel elsewhere
         Case("canny", "e2h canny sigma=0 uint8", True, b, lambda: canny(g8, elo, ehi, sigma=0.0)),
+        # the edges alone, what cv2.Canny computes (no dense float32 magnitude)
+        Case("canny", "e2h canny sigma=0 uint8 edges only", True, b,
+             lambda: canny(g8, elo, ehi, sigma=0.0, magnitude=False)),
         Case("canny", "e2h canny sigma=1 uint8", True, b, lambda: canny(g8, elo, ehi, sigma=1.0)),
         Case("canny", "e2h canny sigma=0 uint8 backend=torch", True, b,
              lambda: canny(g8, elo, ehi, sigma=0.0, backend="torch")),

@@ -17,7 +17,7 @@ smoothing is :func:`e2h_torch.filters.gaussian_blur`'s.
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Tuple
+from typing import Literal, NamedTuple, Optional, Tuple, overload
 
 import torch
 import torch.nn as nn
@@ -272,9 +272,29 @@ def edge_features(
 
 @_backends.register_kernel("edge_features", "torch")
 def _torch_edge_features(input: torch.Tensor, low: float, high: float, sigma: float, relative: bool,
-                         hysteresis: bool, gradients: bool):
-    """The torch kernel: the strip engine's :func:`~e2h_torch._edges_strips.edge_features_core`."""
-    return edge_features_core(input, low, high, sigma, relative, hysteresis, gradients=gradients)
+                         hysteresis: bool, gradients: bool, magnitude: bool = True):
+    """The torch kernel: the strip engine's :func:`~e2h_torch._edges_strips.edge_features_core`
+    (``magnitude`` False: None for it, which NMS computes anyway)."""
+    mag, edges, gx, gy = edge_features_core(input, low, high, sigma, relative, hysteresis, gradients=gradients)
+    return (mag if magnitude else None), edges, gx, gy
+
+
+@overload
+def canny(input: torch.Tensor, low_threshold: float = ..., high_threshold: float = ..., sigma: float = ..., *,
+          relative: bool = ..., hysteresis: bool = ..., backend: str = ...,
+          magnitude: Literal[True] = ...) -> Tuple[torch.Tensor, torch.Tensor]: ...
+
+
+@overload
+def canny(input: torch.Tensor, low_threshold: float = ..., high_threshold: float = ..., sigma: float = ..., *,
+          relative: bool = ..., hysteresis: bool = ..., backend: str = ...,
+          magnitude: Literal[False]) -> Tuple[None, torch.Tensor]: ...
+
+
+@overload
+def canny(input: torch.Tensor, low_threshold: float = ..., high_threshold: float = ..., sigma: float = ..., *,
+          relative: bool = ..., hysteresis: bool = ..., backend: str = ...,
+          magnitude: bool = ...) -> Tuple[Optional[torch.Tensor], torch.Tensor]: ...
 
 
 def canny(
@@ -286,7 +306,8 @@ def canny(
     relative: bool = False,
     hysteresis: bool = True,
     backend: str = "auto",
-) -> Tuple[torch.Tensor, torch.Tensor]:
+    magnitude: bool = True,
+) -> Tuple[Optional[torch.Tensor], torch.Tensor]:
     r"""Canny edge detector with exact hysteresis.
 
     A thin wrapper of :func:`edge_features` (see there for the steps, the
@@ -312,13 +333,19 @@ def canny(
             the pixels, see :func:`edge_features`), the magnitudes agree to
             float rounding. On CPU the OpenCV kernel runs the images of a
             batch in parallel (``torch.get_num_threads()`` threads).
+        magnitude: return the magnitude (default). ``False``: ``None`` in its
+            place, the edges alone, as ``cv2.Canny`` gives them. The
+            magnitude is a dense float32 image (four bytes per pixel, zero
+            off the edges); with the OpenCV kernel, writing it costs about as
+            much as finding the edges (see ``docs/benchmarks.md``).
 
     Returns:
         ``(magnitude, edges)``, each :math:`(B, 1, H, W)`: the L2 gradient
         magnitude on the edge pixels and 0 elsewhere (float32 for uint8 input,
-        else the input dtype; differentiable with the torch kernel), and the
-        bool edge mask. (:func:`edge_features` keeps the torch kernel's
-        magnitude on the whole NMS ridge, and the gradients.)
+        else the input dtype; differentiable with the torch kernel; ``None``
+        with ``magnitude=False``), and the bool edge mask. (:func:`edge_features`
+        keeps the torch kernel's magnitude on the whole NMS ridge, and the
+        gradients.)
 
     Raises:
         TypeError, ValueError: as :func:`edge_features` (bad dtype, shape,
@@ -341,48 +368,54 @@ def canny(
     """
     check_image(input, "input", dtypes=IMAGE_DTYPES, channels=(1, 3))
     _check_params(low_threshold, high_threshold, sigma, relative, hysteresis)
+    check_bool(magnitude, "magnitude")
     kernel = _backends.get_kernel("edge_features", backend, input, relative=relative)
     check_finite(input, "input")
     if input.shape[0] == 0:
         f = edge_features(input, low_threshold, high_threshold, sigma, relative=relative, hysteresis=hysteresis,
                           backend=backend)
-        return f.magnitude, f.edges
+        return (f.magnitude if magnitude else None), f.edges
     # same computation as edge_features, without the gx, gy that canny does not return
-    magnitude, edges, _, _ = kernel(input, float(low_threshold), float(high_threshold), float(sigma), relative,
-                                    hysteresis, False)
-    if kernel is not _canny_opencv.opencv_edge_features:
-        magnitude = magnitude * edges  # the torch kernel keeps the NMS ridge: the magnitude on the edges only
-    return magnitude, edges
+    mag, edges, _, _ = kernel(input, float(low_threshold), float(high_threshold), float(sigma), relative,
+                              hysteresis, False, magnitude)
+    if mag is not None and kernel is not _canny_opencv.opencv_edge_features:
+        mag = mag * edges  # the torch kernel keeps the NMS ridge: the magnitude on the edges only
+    return mag, edges
 
 
 class Canny(nn.Module):
     r"""Module form of :func:`canny`.
 
     Args:
-        low_threshold, high_threshold, sigma, relative, hysteresis, backend: as
-            in :func:`canny` (validated here).
+        low_threshold, high_threshold, sigma, relative, hysteresis, backend,
+            magnitude: as in :func:`canny` (validated here).
 
     Shape:
         - Input: :math:`(B, 1, H, W)` or :math:`(B, 3, H, W)`, uint8 or float.
-        - Output: ``(magnitude, edges)``, each :math:`(B, 1, H, W)`.
+        - Output: ``(magnitude, edges)``, each :math:`(B, 1, H, W)`
+          (``magnitude`` None with ``magnitude=False``).
     """
 
     def __init__(self, low_threshold: float = 0.1, high_threshold: float = 0.2, sigma: float = 1.0,
-                 relative: bool = False, hysteresis: bool = True, backend: str = "auto") -> None:
+                 relative: bool = False, hysteresis: bool = True, backend: str = "auto",
+                 magnitude: bool = True) -> None:
         super().__init__()
         _check_params(low_threshold, high_threshold, sigma, relative, hysteresis)
         check_choice(backend, "backend", _backends.BACKENDS)
+        check_bool(magnitude, "magnitude")
         self.backend = backend
+        self.magnitude = magnitude
         self.low_threshold = low_threshold
         self.high_threshold = high_threshold
         self.sigma = sigma
         self.relative = relative
         self.hysteresis = hysteresis
 
-    def forward(self, input: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        return canny(input, self.low_threshold, self.high_threshold, self.sigma,
-                     relative=self.relative, hysteresis=self.hysteresis, backend=self.backend)
+    def forward(self, input: torch.Tensor) -> Tuple[Optional[torch.Tensor], torch.Tensor]:
+        return canny(input, self.low_threshold, self.high_threshold, self.sigma, relative=self.relative,
+                     hysteresis=self.hysteresis, backend=self.backend, magnitude=self.magnitude)
 
     def extra_repr(self) -> str:
         return (f"low_threshold={self.low_threshold}, high_threshold={self.high_threshold}, sigma={self.sigma}, "
-                f"relative={self.relative}, hysteresis={self.hysteresis}, backend={self.backend!r}")
+                f"relative={self.relative}, hysteresis={self.hysteresis}, backend={self.backend!r}, "
+                f"magnitude={self.magnitude}")

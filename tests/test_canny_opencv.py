@@ -94,6 +94,52 @@ def test_uint8_grey_without_smoothing_is_cv2_canny(name, t1, t2):
     np.testing.assert_allclose(mag[:, 0].numpy(), ridge, rtol=1e-6, atol=0)
 
 
+@pytest.mark.parametrize("backend", ["torch", "opencv"])
+@pytest.mark.parametrize("name", ["fiducial RGB uint8", "fiducial grey uint8", "texture float32"])
+@pytest.mark.parametrize("sigma", [0.0, 1.0])
+@pytest.mark.parametrize("hysteresis", [True, False])
+def test_edges_without_the_magnitude_are_the_edges_with_it(backend, name, sigma, hysteresis):
+    x = INPUTS[name]()
+    before = x.clone()
+    mag, edges = canny(x, LOW, HIGH, sigma, hysteresis=hysteresis, backend=backend)
+    none, alone = canny(x, LOW, HIGH, sigma, hysteresis=hysteresis, backend=backend, magnitude=False)
+    assert none is None and mag is not None
+    assert alone.dtype == torch.bool and alone.shape == edges.shape and edges.any()
+    assert torch.equal(alone, edges)
+    assert torch.equal(x, before)
+
+
+@pytest.mark.parametrize("b", [1, 3])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_uint8_edges_alone_are_cv2_canny_in_batches(b, threads):
+    # one image on two threads: cv2.Canny of the image with OpenCV's threads; else its Sobel sums, image by image
+    x = grey_u8(torch.cat([frames(), frames()[:1]]))[:b]
+    user = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        none, edges = canny(x, LOW, HIGH, 0.0, magnitude=False)  # auto: OpenCV on CPU
+    finally:
+        torch.set_num_threads(user)
+    expected = np.stack([cv2.Canny(f[0].numpy(), 50, 100, L2gradient=True) > 0 for f in x])
+    assert none is None and expected.any()
+    assert np.array_equal(edges[:, 0].numpy(), expected)
+
+
+def test_magnitude_flag_is_checked_and_kept_by_the_module():
+    x = texture()
+    with pytest.raises(TypeError, match="magnitude"):
+        canny(x, LOW, HIGH, magnitude="no")  # type: ignore[call-overload]
+    with pytest.raises(TypeError, match="magnitude"):
+        Canny(LOW, HIGH, magnitude=1)  # type: ignore[arg-type]
+    module = Canny(LOW, HIGH, 1.0, magnitude=False)
+    assert "magnitude=False" in repr(module)
+    none, edges = module(x)
+    assert none is None and torch.equal(edges, canny(x, LOW, HIGH, 1.0)[1])
+    empty = torch.zeros(0, 1, 8, 9, dtype=torch.uint8)
+    none, edges = canny(empty, LOW, HIGH, magnitude=False)
+    assert none is None and edges.shape == (0, 1, 8, 9) and edges.dtype == torch.bool
+
+
 def test_hysteresis_off_gives_the_candidates():
     x = texture()
     _, cand = canny(x, LOW, HIGH, 1.0, hysteresis=False, backend="opencv")
