@@ -191,6 +191,13 @@ class FiducialDetector(nn.Module):
           frames runs in sub-batches of that size (the same values; their
           intermediates then stay in cache), the fine stage on the whole batch.
         - Output: :class:`FiducialResult` with tensors on the input's device.
+
+    With autograd on (the default grad mode), a call records the operations
+    that depend on the segmenter's parameters and on float frames that require
+    grad. Under ``torch.no_grad()`` it runs in ``torch.inference_mode()``
+    inside (less bookkeeping for each of its many small operations) and
+    returns ordinary tensors; under ``torch.inference_mode()`` it returns
+    inference tensors.
     """
 
     def __init__(
@@ -270,6 +277,17 @@ class FiducialDetector(nn.Module):
     def forward(self, frames: torch.Tensor) -> FiducialResult:
         check_image(frames, "frames", dtypes=IMAGE_DTYPES, channels=(3,))
         check_not_meta(frames, "frames")
+        if not torch.is_grad_enabled() and not torch.is_inference_mode_enabled() and not torch.compiler.is_compiling():
+            # under no_grad nothing is recorded either way: inference mode also skips the version counters and
+            # views' bookkeeping of the call's thousands of small operations.
+            # The outputs are copied out of it: ordinary tensors, usable with autograd afterwards.
+            with torch.inference_mode():
+                result = self._detect(frames)
+            return FiducialResult(*(v.clone() for v in result))
+        return self._detect(frames)
+
+    def _detect(self, frames: torch.Tensor) -> FiducialResult:
+        """:meth:`forward` on checked ``frames``."""
         t, _, h, w = frames.shape
         dev = frames.device
         fdt = torch.float64 if frames.dtype == torch.float64 else torch.float32

@@ -105,6 +105,33 @@ def test_float_input_and_empty_batch(clean_run):
     assert empty.red.shape == (0, 2) and empty.found.shape == (0, 2) and empty.theta_deg.shape == (0,)
 
 
+def test_a_no_grad_call_equals_the_inference_call_and_gives_ordinary_tensors(clean_run, monkeypatch):
+    frames, _ = clean_run
+    det = FiducialDetector(RADII)
+    with torch.inference_mode():
+        ref = det(frames[:2])
+    modes = []
+    detect = FiducialDetector._detect
+
+    def spy(self, x):
+        modes.append(torch.is_inference_mode_enabled())
+        return detect(self, x)
+
+    monkeypatch.setattr(FiducialDetector, "_detect", spy)
+    with torch.no_grad():
+        res = det(frames[:2])
+    det(frames[:1])  # grad mode: recorded for the segmenter's parameters, not in inference mode
+    assert modes == [True, False]
+    for name, a, b in zip(res._fields, res, ref):
+        assert not a.is_inference(), name
+        assert a.dtype == b.dtype and torch.equal(torch.nan_to_num(a), torch.nan_to_num(b)), name
+    assert bool(res.found.all())
+    w = torch.ones(2, requires_grad=True)  # the outputs can be saved for backward and changed in place
+    (res.red[:, 0] * w).sum().backward()
+    assert torch.equal(w.grad, res.red[:, 0])
+    res.red.add_(1.0)
+
+
 def test_gradients_reach_frames_and_segmenter(clean_run):
     frames, _ = clean_run
     x = (frames[:1].double() / 255).requires_grad_()
