@@ -223,9 +223,10 @@ def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: fl
 
         def exact(i: int) -> None:
             if mag_np is None and gx is None and cv2.getNumThreads() > 1:
-                # the edges alone, with OpenCV's own threads (one image, or threads to spare): cv2.Canny of the
-                # image, the same edges as of its Sobel sums; OpenCV's parallel Canny then takes 0.8-0.9 of
-                # their time. On one thread OpenCV runs IPP's Canny, 2-3 x slower than the pair.
+                # the edges alone where OpenCV's pool has several threads (map_images runs a single image in
+                # the calling thread with the user's count): cv2.Canny of the image, the same edges as of its
+                # Sobel sums; OpenCV's parallel Canny then takes 0.8-0.9 of their time. On one thread OpenCV
+                # runs IPP's Canny, 2-3 x slower than the pair.
                 cv2.bitwise_and(cv2.Canny(g[i], low / _U8_SCALE, high / _U8_SCALE, edges=edges_np[i],
                                           L2gradient=True), 1, dst=edges_np[i])
                 return
