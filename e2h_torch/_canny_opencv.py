@@ -225,8 +225,8 @@ def opencv_edge_features(input: torch.Tensor, low: float, high: float, sigma: fl
             if mag_np is None and gx is None and cv2.getNumThreads() > 1:
                 # the edges alone where OpenCV's pool has several threads (map_images runs a single image in
                 # the calling thread with the user's count): cv2.Canny of the image, the same edges as of its
-                # Sobel sums; OpenCV's parallel Canny then takes 0.8-0.9 of their time. On one thread OpenCV
-                # runs IPP's Canny, 2-3 x slower than the pair.
+                # Sobel sums, and OpenCV's parallel Canny is faster there than the pair. On one thread OpenCV
+                # runs IPP's Canny, slower than the pair (docs/benchmarks.md, the 1-thread rows).
                 cv2.bitwise_and(cv2.Canny(g[i], low / _U8_SCALE, high / _U8_SCALE, edges=edges_np[i],
                                           L2gradient=True), 1, dst=edges_np[i])
                 return
