@@ -250,10 +250,13 @@ def user_threads() -> int:
 
 
 @contextlib.contextmanager
-def threads_for_pixels(x: torch.Tensor, torch_pixels: int, image_pixels: int) -> Iterator[None]:
+def threads_for_pixels(x: torch.Tensor, torch_pixels: int, image_pixels: int, *,
+                       torch_frames: Optional[int] = None) -> Iterator[None]:
     """A scope that gives the work on the CPU images ``x`` (B, C, H, W) threads by its size: its torch
-    operations one thread per ``torch_pixels`` pixels of ``x``, :func:`map_images` and the hybrid median's
-    tiles one per ``image_pixels`` (each at least one and at most the user's ``torch.get_num_threads()``).
+    operations one thread per ``torch_pixels`` pixels of ``x`` (of at most ``torch_frames`` of its images: the
+    most that one torch operation holds, where the work runs in sub-batches; None: all of them),
+    :func:`map_images` and the hybrid median's tiles one per ``image_pixels`` pixels of ``x`` (each at least one
+    and at most the user's ``torch.get_num_threads()``).
 
     Each thread costs a wake-up per use: under ``OMP_WAIT_POLICY=PASSIVE``
     (the default e2h_torch sets) every operation that ATen splits over its
@@ -264,12 +267,13 @@ def threads_for_pixels(x: torch.Tensor, torch_pixels: int, image_pixels: int) ->
     Nothing changes on other devices, or inside another such scope.
     """
     user = torch.get_num_threads()
-    pixels = x.shape[0] * x.shape[-2] * x.shape[-1]
+    frame = x.shape[-2] * x.shape[-1]
+    held = x.shape[0] if torch_frames is None else min(x.shape[0], torch_frames)
 
-    def share(per: int) -> int:
+    def share(pixels: int, per: int) -> int:
         return max(1, min(user, pixels // max(1, per)))
 
-    count, width = share(torch_pixels), share(image_pixels)
+    count, width = share(held * frame, torch_pixels), share(x.shape[0] * frame, image_pixels)
     if x.device.type != "cpu" or (count == user and width == user) or getattr(_CALL, "width", 0):
         yield
         return

@@ -67,10 +67,13 @@ ELLIPSE_PROPOSAL = 0.7
 #: whole-frame intermediates then stay in cache. The fine stage runs once on the crops
 #: of the whole batch (its cost is mostly per operation, not per crop).
 CPU_CHUNK = 8
-#: On CPU, a call's torch operations run on one thread per this many pixels of its frames (four 720p frames),
-#: and its per-image kernels and hybrid median tiles on one thread per CPU_PIXELS_PER_IMAGE_THREAD (one 720p
-#: frame); at most the user's count (``_backends.threads_for_pixels``).
-CPU_PIXELS_PER_TORCH_THREAD = 4 * 1280 * 720
+#: On CPU, a call's torch operations run on one thread per this many pixels of a coarse sub-batch (at most
+#: CPU_CHUNK frames: the most one of its operations holds), i.e. one thread for 720p or 1080p frames and two for
+#: a sub-batch of eight 4K frames; its per-image kernels and hybrid median tiles run on one thread per
+#: CPU_PIXELS_PER_IMAGE_THREAD pixels of the frames (one 720p frame); at most the user's count
+#: (``_backends.threads_for_pixels``). Smaller operations lose more in thread wake-ups than their split saves
+#: (docs/benchmarks.md, "Threads").
+CPU_PIXELS_PER_TORCH_THREAD = 32 * 1280 * 720
 CPU_PIXELS_PER_IMAGE_THREAD = 1280 * 720
 
 
@@ -307,7 +310,7 @@ class FiducialDetector(nn.Module):
         if eager_cpu:
             scope.enter_context(_backends.opencv_per_image())
             scope.enter_context(_backends.threads_for_pixels(frames, CPU_PIXELS_PER_TORCH_THREAD,
-                                                             CPU_PIXELS_PER_IMAGE_THREAD))
+                                                             CPU_PIXELS_PER_IMAGE_THREAD, torch_frames=CPU_CHUNK))
         with scope:
             if eager_cpu and t > CPU_CHUNK:
                 # on CPU, coarse sub-batches whose intermediates stay in cache (each frame's proposals are

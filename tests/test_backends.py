@@ -176,6 +176,11 @@ def test_threads_for_pixels_gives_threads_by_size_and_the_count_back():
                 assert torch.get_num_threads() == 1 and _backends.user_threads() == 1
                 raise ValueError("inside")
         assert torch.get_num_threads() == 4 and _backends.user_threads() == 4  # after an error too
+        with _backends.threads_for_pixels(torch.zeros(6, 3, 10, 10), 100, 100, torch_frames=2):
+            # torch: the pixels of 2 of the 6 images, 200 // 100; images: all of them, 600 // 100, at most 4
+            assert torch.get_num_threads() == 2 and _backends.user_threads() == 4
+        with _backends.threads_for_pixels(torch.zeros(6, 3, 10, 10), 100, 100, torch_frames=9):  # all 6 held
+            assert torch.get_num_threads() == 4 and _backends.user_threads() == 4
         with _backends.threads_for_pixels(torch.zeros(3, 3, 10, 10, device="meta"), 1000, 1000):  # not CPU
             assert torch.get_num_threads() == 4 and _backends.user_threads() == 4
     finally:

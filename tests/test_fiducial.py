@@ -276,8 +276,9 @@ def test_a_cpu_call_gives_the_same_result_on_any_number_of_torch_threads(clean_r
 
 
 def test_a_cpu_call_gives_threads_by_the_frames_size(clean_run, monkeypatch):
-    # inside the call: torch operations one thread per CPU_PIXELS_PER_TORCH_THREAD pixels, the per-image work one
-    # per CPU_PIXELS_PER_IMAGE_THREAD, at most the user's count; the user's count after it
+    # inside the call: torch operations one thread per CPU_PIXELS_PER_TORCH_THREAD pixels of a coarse sub-batch
+    # (at most CPU_CHUNK frames), the per-image work one per CPU_PIXELS_PER_IMAGE_THREAD pixels of all the frames,
+    # at most the user's count; the user's count after it
     import e2h_torch.fiducial as fid
     from e2h_torch import _backends
 
@@ -295,8 +296,12 @@ def test_a_cpu_call_gives_threads_by_the_frames_size(clean_run, monkeypatch):
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(3)
-        for per_torch, per_image, expected in [(pixels, pixels // 2, (1, 2)), (1, 1, (3, 3)),
-                                               (2 * pixels, 4 * pixels, (1, 1))]:
+        assert frames.shape[0] == 4
+        for chunk, per_torch, per_image, expected in [(8, pixels, pixels // 2, (1, 2)), (8, 1, 1, (3, 3)),
+                                                      (8, 2 * pixels, 4 * pixels, (1, 1)),
+                                                      (8, pixels // 2, pixels // 2, (2, 2)),
+                                                      (2, pixels // 2, pixels // 2, (1, 2))]:  # 2 of 4 frames
+            monkeypatch.setattr(fid, "CPU_CHUNK", chunk)
             monkeypatch.setattr(fid, "CPU_PIXELS_PER_TORCH_THREAD", per_torch)
             monkeypatch.setattr(fid, "CPU_PIXELS_PER_IMAGE_THREAD", per_image)
             seen.clear()
