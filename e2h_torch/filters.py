@@ -72,8 +72,10 @@ def _tiles(planes: int, height: int, width: int, tile_elements: int) -> Tuple[in
     return per, rows
 
 
-#: Fewest elements of a tile the inference path splits off for another thread: below, one thread does it all.
-_MIN_SHARED_TILE = 1 << 15
+#: Fewest elements per thread of the inference path's tiles: one thread per this many elements of the padded
+#: planes at most. On smaller shares (the detector's crops of 8 or 16 frames, 0.2-0.4 M elements in all) the
+#: threads hand the GIL to each other between operations of a few microseconds each, and two take longer than one.
+_MIN_SHARED_TILE = 1 << 18
 
 
 def _default_tile_elements(device: torch.device, dtype: torch.dtype) -> int:
@@ -96,11 +98,11 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
             and keeps it in cache; a tuning knob with no effect on the result.
             Default: 1 MiB per buffer on CPU (2**20 uint8 or 2**18 float32
             elements), 2**22 elements on other devices. Without autograd on
-            CPU the tiles run on ``torch.get_num_threads()`` threads, each
-            op of a tile on one thread, with tiles of at most ``tile_elements
-            / threads`` elements (the same scratch memory at any thread
-            count), and at least one tile per thread where each holds 2**15
-            elements or more.
+            CPU the tiles run on ``torch.get_num_threads()`` threads (fewer
+            where each would get under 2**18 elements), each op of a tile on
+            one thread, with tiles of at most ``tile_elements / threads``
+            elements (the same scratch memory at any thread count), and at
+            least one tile per thread.
 
     Returns:
         (B, C, H, W) tensor of the input's dtype and device; a new tensor (the
@@ -152,9 +154,11 @@ def hybrid_median_blur(input: torch.Tensor, kernel_size: int = 5, *, tile_elemen
         # than eager). Same min/max operations on each element: same result.
         per, rows = n_planes, h
     else:
+        total = n_planes * h * (w + 2 * r)
+        threads = max(1, min(threads, total // _MIN_SHARED_TILE))  # each a share worth its hand-offs
         size = max(1, tile_elements // threads)
-        if threads > 1:  # a tile per thread at least, where each holds a parallel operation's worth
-            size = min(size, max(_MIN_SHARED_TILE, -(-n_planes * h * (w + 2 * r) // threads)))
+        if threads > 1:  # a tile per thread at least
+            size = min(size, -(-total // threads))
         per, rows = _tiles(n_planes, h, w + 2 * r, size)
     tiles = [(p0, min(n_planes, p0 + per), y0, min(h, y0 + rows))
              for p0 in range(0, n_planes, per) for y0 in range(0, h, rows)]

@@ -111,8 +111,8 @@ def test_tiles_on_several_threads_match_the_reference(threads, dtype):
         torch.set_num_threads(before)
 
 
-def test_a_crop_sized_batch_is_split_among_the_threads(monkeypatch):
-    # CPU inference: at least a tile per thread once each holds 2**15 elements or more, none below that
+def test_the_tiles_go_to_as_many_threads_as_their_size_is_worth(monkeypatch):
+    # CPU inference: one thread per 2**18 elements of the padded planes at most, and then a tile per thread
     from e2h_torch import _backends
 
     calls = []
@@ -122,11 +122,18 @@ def test_a_crop_sized_batch_is_split_among_the_threads(monkeypatch):
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        x = random_images((16, 3, 84, 84), torch.uint8, seed=7)  # the detector's crops: 0.3 M elements
+        x = random_images((64, 3, 84, 84), torch.uint8, seed=7)  # the detector's crops of 32 frames: 1.4 M
         y = hybrid_median_blur(x, 5)
         assert len(calls) == 1 and calls[0][0] >= 2 and calls[0][1] == 2
         assert torch.equal(y, hybrid_median_blur(x, 5, tile_elements=1000))
         calls.clear()
+        torch.set_num_threads(8)  # 1.4 M elements: 5 threads' worth
+        assert torch.equal(hybrid_median_blur(x, 5), y)
+        assert len(calls) == 1 and calls[0][0] >= 5 and calls[0][1] == 5
+        calls.clear()
+        torch.set_num_threads(2)
+        small = x[:16]  # the crops of 8 frames: 0.35 M elements, one thread's worth
+        assert torch.equal(hybrid_median_blur(small, 5), y[:16])
         hybrid_median_blur(random_images((1, 1, 40, 40), torch.uint8), 5)  # 2 K elements: one tile, one thread
         assert calls == []
     finally:
