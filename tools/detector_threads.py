@@ -14,6 +14,8 @@ times its fair mode), on the synthetic frames of ``e2h-torch bench``:
 - ``torch-4``: one torch thread per four 720p frames of a sub-batch (two
   threads for a sub-batch of eight 720p frames on a 2-core machine);
 - ``torch-all``: the torch operations on all the user's threads;
+- ``torch-1``: the torch operations on one thread, the per-image work as by
+  default;
 - ``one``: everything on one thread.
 
 It prints ms per frame (median and minimum over the repeats) and each rule's
@@ -45,7 +47,7 @@ def rules() -> Dict[str, Tuple[int, int]]:
     """Name -> (CPU_PIXELS_PER_TORCH_THREAD, CPU_PIXELS_PER_IMAGE_THREAD)."""
     default = (fid.CPU_PIXELS_PER_TORCH_THREAD, fid.CPU_PIXELS_PER_IMAGE_THREAD)
     return {"default": default, "torch-4": (4 * P720, default[1]), "torch-all": (1, default[1]),
-            "one": (2**62, 2**62)}
+            "torch-1": (2**62, default[1]), "one": (2**62, 2**62)}
 
 
 def time_rules(batch: int, size: Tuple[int, int], repeat: int, calls: int) -> Dict[str, List[float]]:
