@@ -94,9 +94,18 @@ def test_tiling_does_not_change_result(tile_elements):
 
 @pytest.mark.parametrize("threads", [1, 2, 3])
 @pytest.mark.parametrize("dtype", [torch.uint8, torch.float32])
-def test_tiles_on_several_threads_match_the_reference(threads, dtype):
+def test_tiles_on_several_threads_match_the_reference(threads, dtype, monkeypatch):
     # CPU inference runs the tiles on torch.get_num_threads() threads (each tile's ops on one thread, with
-    # that thread's own buffers); under inference mode as well, and the caller's thread count comes back
+    # that thread's own buffers); under inference mode as well, and the caller's thread count comes back.
+    # The size bound per thread is lifted, so that this small image (checked against the slow loop) is split.
+    import e2h_torch.filters as filters
+    from e2h_torch import _backends
+
+    monkeypatch.setattr(filters, "_MIN_SHARED_TILE", 1)
+    calls = []
+    real = _backends.map_images
+    monkeypatch.setattr(_backends, "map_images", lambda fn, n, threads=None, **kw: (calls.append((n, threads)),
+                                                                                    real(fn, n, threads, **kw))[1])
     x = random_images((2, 3, 23, 29), dtype, seed=5)
     expected = torch.from_numpy(reference_hybrid_median(x.numpy(), 5))
     before = torch.get_num_threads()
@@ -107,6 +116,7 @@ def test_tiles_on_several_threads_match_the_reference(threads, dtype):
             with torch.inference_mode():
                 assert torch.equal(hybrid_median_blur(x, 5, tile_elements=tile_elements), expected)
             assert torch.get_num_threads() == threads
+        assert (threads == 1) == (calls == []) and all(t == threads for _, t in calls)
     finally:
         torch.set_num_threads(before)
 
