@@ -31,7 +31,8 @@ from ._checks import check_choice
 
 __all__ = ["BACKENDS", "cv2", "empty_cpu", "get_kernel", "map_images", "one_torch_thread", "opencv_per_image",
            "opencv_unusable_reason", "register_kernel", "register_opencv_rule", "registered", "resolve",
-           "threads_for_pixels", "user_threads"]
+           "threads_by_size", "threads_for_pixels", "user_threads", "IMAGE_PIXELS_PER_THREAD",
+           "TORCH_PIXELS_PER_THREAD"]
 
 #: The backend names every dispatched op accepts.
 BACKENDS = ("auto", "torch", "opencv")
@@ -264,7 +265,8 @@ def threads_for_pixels(x: torch.Tensor, torch_pixels: int, image_pixels: int, *,
     work to its pool threads. On a few frames, a call's hundreds of such
     operations cost more in wake-ups than the splits save. The caller's
     ``torch.get_num_threads()`` comes back on exit, after an error too.
-    Nothing changes on other devices, or inside another such scope.
+    Nothing changes on other devices, or inside another such scope (whether
+    or not that one changed the counts).
     """
     user = torch.get_num_threads()
     frame = x.shape[-2] * x.shape[-1]
@@ -274,15 +276,35 @@ def threads_for_pixels(x: torch.Tensor, torch_pixels: int, image_pixels: int, *,
         return max(1, min(user, pixels // max(1, per)))
 
     count, width = share(held * frame, torch_pixels), share(x.shape[0] * frame, image_pixels)
-    if x.device.type != "cpu" or (count == user and width == user) or getattr(_CALL, "width", 0):
+    if x.device.type != "cpu" or getattr(_CALL, "width", 0):
         yield
         return
-    _CALL.width = width
+    _CALL.width = width  # also where nothing changes: a scope inside this one keeps this one's threads
     try:
-        with _torch_threads_then(user, count):
+        if count == user:
             yield
+        else:
+            with _torch_threads_then(user, count):
+                yield
     finally:
         _CALL.width = 0
+
+
+#: The thread rule of the CPU image ops made of many torch operations per call (the fiducial detector, the circle
+#: Hough transform): their torch operations on one thread per this many pixels (32 720p frames), their per-image
+#: kernels and hybrid median tiles on one per :data:`IMAGE_PIXELS_PER_THREAD` (one 720p frame): smaller operations
+#: lose more in thread wake-ups than their split saves (docs/benchmarks.md, "Threads").
+TORCH_PIXELS_PER_THREAD = 32 * 1280 * 720
+IMAGE_PIXELS_PER_THREAD = 1280 * 720
+
+
+def threads_by_size(x: torch.Tensor, *, torch_frames: Optional[int] = None) -> ContextManager[None]:
+    """:func:`threads_for_pixels` of the images ``x`` with :data:`TORCH_PIXELS_PER_THREAD` and
+    :data:`IMAGE_PIXELS_PER_THREAD`, in eager execution on CPU; under ``torch.compile`` or on other devices,
+    a scope that changes nothing."""
+    if x.device.type != "cpu" or torch.compiler.is_compiling():
+        return contextlib.nullcontext()
+    return threads_for_pixels(x, TORCH_PIXELS_PER_THREAD, IMAGE_PIXELS_PER_THREAD, torch_frames=torch_frames)
 
 
 #: ``mapping``: whether this thread is running images of a :func:`map_images` call (a nested call then runs in it).

@@ -71,10 +71,9 @@ CPU_CHUNK = 8
 #: CPU_CHUNK frames: the most one of its operations holds), i.e. one thread for 720p or 1080p frames and two for
 #: a sub-batch of eight 4K frames; its per-image kernels and hybrid median tiles run on one thread per
 #: CPU_PIXELS_PER_IMAGE_THREAD pixels of the frames (one 720p frame); at most the user's count
-#: (``_backends.threads_for_pixels``). Smaller operations lose more in thread wake-ups than their split saves
-#: (docs/benchmarks.md, "Threads").
-CPU_PIXELS_PER_TORCH_THREAD = 32 * 1280 * 720
-CPU_PIXELS_PER_IMAGE_THREAD = 1280 * 720
+#: (``_backends.threads_for_pixels``; the rule of ``_backends.threads_by_size``, here with the sub-batch).
+CPU_PIXELS_PER_TORCH_THREAD = _backends.TORCH_PIXELS_PER_THREAD
+CPU_PIXELS_PER_IMAGE_THREAD = _backends.IMAGE_PIXELS_PER_THREAD
 
 
 class _Coarse(NamedTuple):

@@ -223,7 +223,14 @@ def hough_circles(
 
 
 def _hough_circles(input: torch.Tensor, params: HoughParams) -> HoughResult:
-    """:func:`hough_circles` of a checked ``input`` with checked ``params``."""
+    """:func:`hough_circles` of a checked ``input`` with checked ``params``, on CPU with threads by the images'
+    size (``_backends.threads_by_size``: the many small torch operations of the vote and the fits on one thread
+    below 32 720p frames, the per-image OpenCV kernels one per frame)."""
+    with _backends.threads_by_size(input):
+        return _hough_circles_in(input, params)
+
+
+def _hough_circles_in(input: torch.Tensor, params: HoughParams) -> HoughResult:
     backend = _backends.resolve("edge_points", params.backend, input, relative=params.relative)
     if backend != params.backend:
         params = dataclasses.replace(params, backend=backend)

@@ -171,6 +171,8 @@ def test_threads_for_pixels_gives_threads_by_size_and_the_count_back():
         assert torch.get_num_threads() == 4 and _backends.user_threads() == 4
         with _backends.threads_for_pixels(x, 1, 1):  # every thread has its share: unchanged
             assert torch.get_num_threads() == 4 and _backends.user_threads() == 4
+            with _backends.threads_for_pixels(x, 1000, 1000):  # inside it: unchanged too
+                assert torch.get_num_threads() == 4 and _backends.user_threads() == 4
         with pytest.raises(ValueError, match="inside"):
             with _backends.threads_for_pixels(x, 1000, 1000):
                 assert torch.get_num_threads() == 1 and _backends.user_threads() == 1

@@ -591,3 +591,44 @@ def test_small_radii_with_the_downsampled_accumulator(r):
     x, y, rr = res.circles[0, 0].tolist()
     assert bool(res.valid[0, 0])
     assert math.hypot(x - 25.37, y - 22.81) < 0.1 and abs(rr - r) < 0.1
+
+
+# --------------------------------------------------------------------------- threads
+
+
+@pytest.mark.parametrize("downsample", [1, 3])
+def test_cpu_threads_follow_the_images_size_and_the_result_does_not(downsample, monkeypatch):
+    # on CPU the transform's torch operations run on one thread per TORCH_PIXELS_PER_THREAD pixels, its per-image
+    # OpenCV kernels one per IMAGE_PIXELS_PER_THREAD (at most the user's count), the user's count after the call;
+    # the circles are the same on any number of threads
+    import e2h_torch._hough_edges as he
+    from e2h_torch import _backends
+
+    img = torch.cat([render(120, 160, [(70.3 + 5 * i, 60.6, 22.0, 0.8)], noise=0.02, seed=i) for i in range(3)])
+    seen = []
+    real = he.search
+
+    def spy(*args, **kwargs):
+        seen.append((torch.get_num_threads(), _backends.user_threads()))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(he, "search", spy)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        ref = hough_circles(img, (15, 30), downsample=downsample)
+        torch.set_num_threads(3)
+        pixels = img.shape[0] * img.shape[-2] * img.shape[-1]
+        for per_torch, per_image, expected in [(None, None, (1, 1)), (pixels // 2, pixels // 3, (2, 3)),
+                                               (2 * pixels, pixels // 2, (1, 2))]:
+            if per_torch is not None:
+                monkeypatch.setattr(_backends, "TORCH_PIXELS_PER_THREAD", per_torch)
+                monkeypatch.setattr(_backends, "IMAGE_PIXELS_PER_THREAD", per_image)
+            seen.clear()
+            res = hough_circles(img, (15, 30), downsample=downsample)
+            assert seen and set(seen) == {expected}  # these small images: one thread of each by default
+            assert torch.get_num_threads() == 3 and _backends.user_threads() == 3
+            for a, b in zip(res, ref):
+                assert torch.equal(a, b)
+    finally:
+        torch.set_num_threads(before)
