@@ -125,8 +125,10 @@ def hough_circles_from_gradients(
     b, _, h, w = magnitude.shape
     if b == 0:
         return empty_result(0, params.max_circles, dtype, magnitude.device)
-    pts = edge_points(magnitude.to(dtype), gx.to(dtype), gy.to(dtype), edges, unit=float(params.strength_unit))
-    return search(pts, b, h, w, params)
+    # on CPU, threads by the images' size (see _hough_circles)
+    with _backends.threads_by_size(magnitude):
+        pts = edge_points(magnitude.to(dtype), gx.to(dtype), gy.to(dtype), edges, unit=float(params.strength_unit))
+        return search(pts, b, h, w, params)
 
 
 def hough_circles(

@@ -632,3 +632,32 @@ def test_cpu_threads_follow_the_images_size_and_the_result_does_not(downsample, 
                 assert torch.equal(a, b)
     finally:
         torch.set_num_threads(before)
+
+
+def test_from_gradients_on_cpu_runs_its_torch_operations_on_threads_by_size(monkeypatch):
+    import e2h_torch.hough as hough_module
+    from e2h_torch import _backends
+    from e2h_torch.edges import edge_features
+
+    img = torch.cat([render(120, 160, [(70.3 + 5 * i, 60.6, 22.0, 0.8)], noise=0.02, seed=i) for i in range(3)])
+    f = edge_features(img, 0.015, 0.03, sigma=1.0)
+    seen = []
+    real = hough_module.search
+
+    def spy(*args, **kwargs):
+        seen.append((torch.get_num_threads(), _backends.user_threads()))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(hough_module, "search", spy)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        ref = hough_circles_from_gradients(f.magnitude, f.gx, f.gy, (15, 30), edges=f.edges)
+        torch.set_num_threads(3)
+        seen.clear()
+        res = hough_circles_from_gradients(f.magnitude, f.gx, f.gy, (15, 30), edges=f.edges)
+        assert seen == [(1, 1)] and torch.get_num_threads() == 3  # small images: one thread of each
+        for a, b in zip(res, ref):
+            assert torch.equal(a, b)
+    finally:
+        torch.set_num_threads(before)
