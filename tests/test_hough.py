@@ -596,68 +596,71 @@ def test_small_radii_with_the_downsampled_accumulator(r):
 # --------------------------------------------------------------------------- threads
 
 
+def three_disk_images():
+    """(3, 1, 120, 160) small noisy disks: far below a torch thread's or an image thread's share of pixels."""
+    return torch.cat([render(120, 160, [(70.3 + 5 * i, 60.6, 22.0, 0.8)], noise=0.02, seed=i) for i in range(3)])
+
+
+def spy_threads(monkeypatch, module):
+    """Record (torch threads, image threads) at each call of ``module.search``; returns the list."""
+    from e2h_torch import _backends
+
+    seen = []
+    real = module.search
+
+    def spy(*args, **kwargs):
+        seen.append((torch.get_num_threads(), _backends.user_threads()))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(module, "search", spy)
+    return seen
+
+
+@pytest.fixture
+def threads_back():
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.mark.parametrize("downsample", [1, 3])
-def test_cpu_threads_follow_the_images_size_and_the_result_does_not(downsample, monkeypatch):
+def test_cpu_threads_follow_the_images_size_and_the_result_does_not(downsample, monkeypatch, threads_back):
     # on CPU the transform's torch operations run on one thread per TORCH_PIXELS_PER_THREAD pixels, its per-image
     # OpenCV kernels one per IMAGE_PIXELS_PER_THREAD (at most the user's count), the user's count after the call;
     # the circles are the same on any number of threads
     import e2h_torch._hough_edges as he
     from e2h_torch import _backends
 
-    img = torch.cat([render(120, 160, [(70.3 + 5 * i, 60.6, 22.0, 0.8)], noise=0.02, seed=i) for i in range(3)])
-    seen = []
-    real = he.search
-
-    def spy(*args, **kwargs):
-        seen.append((torch.get_num_threads(), _backends.user_threads()))
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(he, "search", spy)
-    before = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        ref = hough_circles(img, (15, 30), downsample=downsample)
-        torch.set_num_threads(3)
-        pixels = img.shape[0] * img.shape[-2] * img.shape[-1]
-        for per_torch, per_image, expected in [(None, None, (1, 1)), (pixels // 2, pixels // 3, (2, 3)),
-                                               (2 * pixels, pixels // 2, (1, 2))]:
-            if per_torch is not None:
-                monkeypatch.setattr(_backends, "TORCH_PIXELS_PER_THREAD", per_torch)
-                monkeypatch.setattr(_backends, "IMAGE_PIXELS_PER_THREAD", per_image)
-            seen.clear()
-            res = hough_circles(img, (15, 30), downsample=downsample)
-            assert seen and set(seen) == {expected}  # these small images: one thread of each by default
-            assert torch.get_num_threads() == 3 and _backends.user_threads() == 3
-            for a, b in zip(res, ref):
-                assert torch.equal(a, b)
-    finally:
-        torch.set_num_threads(before)
-
-
-def test_from_gradients_on_cpu_runs_its_torch_operations_on_threads_by_size(monkeypatch):
-    import e2h_torch.hough as hough_module
-    from e2h_torch import _backends
-    from e2h_torch.edges import edge_features
-
-    img = torch.cat([render(120, 160, [(70.3 + 5 * i, 60.6, 22.0, 0.8)], noise=0.02, seed=i) for i in range(3)])
-    f = edge_features(img, 0.015, 0.03, sigma=1.0)
-    seen = []
-    real = hough_module.search
-
-    def spy(*args, **kwargs):
-        seen.append((torch.get_num_threads(), _backends.user_threads()))
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(hough_module, "search", spy)
-    before = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        ref = hough_circles_from_gradients(f.magnitude, f.gx, f.gy, (15, 30), edges=f.edges)
-        torch.set_num_threads(3)
+    img = three_disk_images()
+    seen = spy_threads(monkeypatch, he)
+    torch.set_num_threads(1)
+    ref = hough_circles(img, (15, 30), downsample=downsample)
+    torch.set_num_threads(3)
+    pixels = img.shape[0] * img.shape[-2] * img.shape[-1]
+    for per_torch, per_image, expected in [(None, None, (1, 1)), (pixels // 2, pixels // 3, (2, 3)),
+                                           (2 * pixels, pixels // 2, (1, 2))]:
+        if per_torch is not None:
+            monkeypatch.setattr(_backends, "TORCH_PIXELS_PER_THREAD", per_torch)
+            monkeypatch.setattr(_backends, "IMAGE_PIXELS_PER_THREAD", per_image)
         seen.clear()
-        res = hough_circles_from_gradients(f.magnitude, f.gx, f.gy, (15, 30), edges=f.edges)
-        assert seen == [(1, 1)] and torch.get_num_threads() == 3  # small images: one thread of each
+        res = hough_circles(img, (15, 30), downsample=downsample)
+        assert seen and set(seen) == {expected}  # these small images: one thread of each by default
+        assert torch.get_num_threads() == 3 and _backends.user_threads() == 3
         for a, b in zip(res, ref):
             assert torch.equal(a, b)
-    finally:
-        torch.set_num_threads(before)
+
+
+def test_from_gradients_on_cpu_runs_its_torch_operations_on_threads_by_size(monkeypatch, threads_back):
+    import e2h_torch.hough as hough_module
+    from e2h_torch.edges import edge_features
+
+    f = edge_features(three_disk_images(), 0.015, 0.03, sigma=1.0)
+    seen = spy_threads(monkeypatch, hough_module)
+    torch.set_num_threads(1)
+    ref = hough_circles_from_gradients(f.magnitude, f.gx, f.gy, (15, 30), edges=f.edges)
+    torch.set_num_threads(3)
+    seen.clear()
+    res = hough_circles_from_gradients(f.magnitude, f.gx, f.gy, (15, 30), edges=f.edges)
+    assert seen == [(1, 1)] and torch.get_num_threads() == 3  # small images: one thread of each
+    for a, b in zip(res, ref):
+        assert torch.equal(a, b)
