@@ -300,9 +300,9 @@ IMAGE_PIXELS_PER_THREAD = 1280 * 720
 
 def threads_by_size(x: torch.Tensor, *, torch_frames: Optional[int] = None) -> ContextManager[None]:
     """:func:`threads_for_pixels` of the images ``x`` with :data:`TORCH_PIXELS_PER_THREAD` and
-    :data:`IMAGE_PIXELS_PER_THREAD`, in eager execution on CPU; under ``torch.compile`` or on other devices,
-    a scope that changes nothing."""
-    if x.device.type != "cpu" or torch.compiler.is_compiling():
+    :data:`IMAGE_PIXELS_PER_THREAD` (read at each call) in eager execution; under ``torch.compile``, a scope that
+    changes nothing (as :func:`threads_for_pixels` is on other devices)."""
+    if torch.compiler.is_compiling():
         return contextlib.nullcontext()
     return threads_for_pixels(x, TORCH_PIXELS_PER_THREAD, IMAGE_PIXELS_PER_THREAD, torch_frames=torch_frames)
 

@@ -67,13 +67,6 @@ ELLIPSE_PROPOSAL = 0.7
 #: whole-frame intermediates then stay in cache. The fine stage runs once on the crops
 #: of the whole batch (its cost is mostly per operation, not per crop).
 CPU_CHUNK = 8
-#: On CPU, a call's torch operations run on one thread per this many pixels of a coarse sub-batch (at most
-#: CPU_CHUNK frames: the most one of its operations holds), i.e. one thread for 720p or 1080p frames and two for
-#: a sub-batch of eight 4K frames; its per-image kernels and hybrid median tiles run on one thread per
-#: CPU_PIXELS_PER_IMAGE_THREAD pixels of the frames (one 720p frame); at most the user's count
-#: (``_backends.threads_for_pixels``; the rule of ``_backends.threads_by_size``, here with the sub-batch).
-CPU_PIXELS_PER_TORCH_THREAD = _backends.TORCH_PIXELS_PER_THREAD
-CPU_PIXELS_PER_IMAGE_THREAD = _backends.IMAGE_PIXELS_PER_THREAD
 
 
 class _Coarse(NamedTuple):
@@ -304,12 +297,12 @@ class FiducialDetector(nn.Module):
         eager_cpu = dev.type == "cpu" and not torch.compiler.is_compiling()
         # on CPU, OpenCV's pool at one thread for the whole call (its kernels run one image per worker of
         # _backends.map_images, and each change of its thread count restarts its threads), and threads by the
-        # frames' size
+        # frames' size (_backends.threads_by_size), the torch threads counted on one coarse sub-batch (the most
+        # one of its operations holds): one for 720p or 1080p frames, two for eight 4K frames
         scope = contextlib.ExitStack()
         if eager_cpu:
             scope.enter_context(_backends.opencv_per_image())
-            scope.enter_context(_backends.threads_for_pixels(frames, CPU_PIXELS_PER_TORCH_THREAD,
-                                                             CPU_PIXELS_PER_IMAGE_THREAD, torch_frames=CPU_CHUNK))
+            scope.enter_context(_backends.threads_by_size(frames, torch_frames=CPU_CHUNK))
         with scope:
             if eager_cpu and t > CPU_CHUNK:
                 # on CPU, coarse sub-batches whose intermediates stay in cache (each frame's proposals are

@@ -7,15 +7,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 import detector_threads  # noqa: E402  (a tool, not a package module)
 
 import e2h_torch.fiducial as fid  # noqa: E402
+from e2h_torch import _backends  # noqa: E402
 
 
 def test_each_rule_is_timed_and_the_constants_come_back(monkeypatch):
-    before = (fid.CPU_PIXELS_PER_TORCH_THREAD, fid.CPU_PIXELS_PER_IMAGE_THREAD)
+    before = (_backends.TORCH_PIXELS_PER_THREAD, _backends.IMAGE_PIXELS_PER_THREAD)
     seen = []
     real = fid.FiducialDetector.forward
 
     def spy(self, frames):
-        seen.append((fid.CPU_PIXELS_PER_TORCH_THREAD, fid.CPU_PIXELS_PER_IMAGE_THREAD))
+        seen.append((_backends.TORCH_PIXELS_PER_THREAD, _backends.IMAGE_PIXELS_PER_THREAD))
         return real(self, frames)
 
     monkeypatch.setattr(fid.FiducialDetector, "forward", spy)
@@ -24,4 +25,4 @@ def test_each_rule_is_timed_and_the_constants_come_back(monkeypatch):
     assert list(out) == list(rules)
     assert all(len(v) == 2 and all(t > 0 for t in v) for v in out.values())
     assert set(seen) == set(rules.values())  # each rule's constants were in force during its calls
-    assert (fid.CPU_PIXELS_PER_TORCH_THREAD, fid.CPU_PIXELS_PER_IMAGE_THREAD) == before
+    assert (_backends.TORCH_PIXELS_PER_THREAD, _backends.IMAGE_PIXELS_PER_THREAD) == before

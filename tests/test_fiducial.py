@@ -254,11 +254,11 @@ def test_a_cpu_call_gives_the_same_result_on_any_number_of_torch_threads(clean_r
     # the hybrid median's tiles and the OpenCV kernels run on the torch threads (one torch thread each inside
     # them, under the caller's autograd mode); the result does not depend on how many, and the caller's count
     # comes back. by_size: the threads the frames' size gives (these small frames: one); else every thread
-    import e2h_torch.fiducial as fid
+    from e2h_torch import _backends
 
     if not by_size:
-        monkeypatch.setattr(fid, "CPU_PIXELS_PER_TORCH_THREAD", 1)
-        monkeypatch.setattr(fid, "CPU_PIXELS_PER_IMAGE_THREAD", 1)
+        monkeypatch.setattr(_backends, "TORCH_PIXELS_PER_THREAD", 1)
+        monkeypatch.setattr(_backends, "IMAGE_PIXELS_PER_THREAD", 1)
     frames, _ = clean_run
     det = FiducialDetector(RADII)
     before = torch.get_num_threads()
@@ -276,8 +276,8 @@ def test_a_cpu_call_gives_the_same_result_on_any_number_of_torch_threads(clean_r
 
 
 def test_a_cpu_call_gives_threads_by_the_frames_size(clean_run, monkeypatch):
-    # inside the call: torch operations one thread per CPU_PIXELS_PER_TORCH_THREAD pixels of a coarse sub-batch
-    # (at most CPU_CHUNK frames), the per-image work one per CPU_PIXELS_PER_IMAGE_THREAD pixels of all the frames,
+    # inside the call: torch operations one thread per TORCH_PIXELS_PER_THREAD pixels of a coarse sub-batch
+    # (at most CPU_CHUNK frames), the per-image work one per IMAGE_PIXELS_PER_THREAD pixels of all the frames,
     # at most the user's count; the user's count after it
     import e2h_torch.fiducial as fid
     from e2h_torch import _backends
@@ -302,8 +302,8 @@ def test_a_cpu_call_gives_threads_by_the_frames_size(clean_run, monkeypatch):
                                                       (8, pixels // 2, pixels // 2, (2, 2)),
                                                       (2, pixels // 2, pixels // 2, (1, 2))]:  # 2 of 4 frames
             monkeypatch.setattr(fid, "CPU_CHUNK", chunk)
-            monkeypatch.setattr(fid, "CPU_PIXELS_PER_TORCH_THREAD", per_torch)
-            monkeypatch.setattr(fid, "CPU_PIXELS_PER_IMAGE_THREAD", per_image)
+            monkeypatch.setattr(_backends, "TORCH_PIXELS_PER_THREAD", per_torch)
+            monkeypatch.setattr(_backends, "IMAGE_PIXELS_PER_THREAD", per_image)
             seen.clear()
             det(frames)
             assert seen and set(seen) == {expected}

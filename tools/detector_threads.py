@@ -3,9 +3,9 @@
 
 A detector call on CPU gives its torch operations and its per-image work
 (OpenCV kernels, hybrid median tiles) threads by the frames' size
-(``fiducial.CPU_PIXELS_PER_TORCH_THREAD`` per torch thread, counted on one
+(``_backends.TORCH_PIXELS_PER_THREAD`` per torch thread, counted on one
 coarse sub-batch of at most ``fiducial.CPU_CHUNK`` frames;
-``fiducial.CPU_PIXELS_PER_IMAGE_THREAD`` per image thread). This tool times
+``_backends.IMAGE_PIXELS_PER_THREAD`` per image thread). This tool times
 the same call with those constants set otherwise, the rules in turn (a warm
 loop of each, the order alternating over the repeats, as ``e2h-torch bench``
 times its fair mode), on the synthetic frames of ``e2h-torch bench``:
@@ -36,6 +36,7 @@ from typing import Dict, List, Tuple
 import torch
 
 import e2h_torch.fiducial as fid
+from e2h_torch import _backends
 from e2h_torch._bench_timing import alternating_orders, busy_processes
 from e2h_torch.bench import make_frames
 from e2h_torch.config import load_config
@@ -44,8 +45,8 @@ P720 = 1280 * 720
 
 
 def rules() -> Dict[str, Tuple[int, int]]:
-    """Name -> (CPU_PIXELS_PER_TORCH_THREAD, CPU_PIXELS_PER_IMAGE_THREAD)."""
-    default = (fid.CPU_PIXELS_PER_TORCH_THREAD, fid.CPU_PIXELS_PER_IMAGE_THREAD)
+    """Name -> (TORCH_PIXELS_PER_THREAD, IMAGE_PIXELS_PER_THREAD)."""
+    default = (_backends.TORCH_PIXELS_PER_THREAD, _backends.IMAGE_PIXELS_PER_THREAD)
     return {"default": default, "torch-4": (4 * P720, default[1]), "torch-all": (1, default[1]),
             "torch-1": (2**62, default[1]), "one": (2**62, 2**62)}
 
@@ -57,12 +58,12 @@ def time_rules(batch: int, size: Tuple[int, int], repeat: int, calls: int) -> Di
     named = rules()
     names = list(named)
     out: Dict[str, List[float]] = {n: [] for n in names}
-    saved = (fid.CPU_PIXELS_PER_TORCH_THREAD, fid.CPU_PIXELS_PER_IMAGE_THREAD)
+    saved = (_backends.TORCH_PIXELS_PER_THREAD, _backends.IMAGE_PIXELS_PER_THREAD)
     try:
         with torch.inference_mode():
             for order in alternating_orders(len(names), repeat):
                 for i in order:
-                    fid.CPU_PIXELS_PER_TORCH_THREAD, fid.CPU_PIXELS_PER_IMAGE_THREAD = named[names[i]]
+                    _backends.TORCH_PIXELS_PER_THREAD, _backends.IMAGE_PIXELS_PER_THREAD = named[names[i]]
                     det(x)  # warm-up
                     times = []
                     for _ in range(calls):
@@ -71,7 +72,7 @@ def time_rules(batch: int, size: Tuple[int, int], repeat: int, calls: int) -> Di
                         times.append(time.perf_counter() - t0)
                     out[names[i]].append(1e3 * statistics.median(times) / batch)
     finally:
-        fid.CPU_PIXELS_PER_TORCH_THREAD, fid.CPU_PIXELS_PER_IMAGE_THREAD = saved
+        _backends.TORCH_PIXELS_PER_THREAD, _backends.IMAGE_PIXELS_PER_THREAD = saved
     return out
 
 
